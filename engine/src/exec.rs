@@ -1,0 +1,782 @@
+//! The executor: computes cache keys, reuses what is cached, runs the rest in
+//! parallel, stores results, writes exports and the run record.
+//!
+//! Keys are computed top-down from parameters, input keys and file contents, before
+//! anything runs, so a fully cached rerun reads only manifests. Per-subject ops get one
+//! key (and one cache entry) per subject, built from that subject's inputs only.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::Instant;
+
+use arrow_array::RecordBatch;
+
+use crate::cache::{Cache, CacheError, Lookup, Manifest};
+use crate::graph::{Graph, Node};
+use crate::hash::{hash_path, KeyHasher};
+use crate::op::{Inputs, OpError, Partition, RunCtx};
+use crate::record::{NodeRecord, RunRecord};
+use crate::registry::Registry;
+use crate::table;
+
+/// What happened to a node (or one subject of a per-subject node).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Outcome {
+    /// Taken from the cache.
+    Cached,
+    /// Computed in this run.
+    Computed,
+    /// Failed.
+    Failed,
+    /// Not run because an input failed.
+    Skipped,
+}
+
+/// One event of a run. Tests assert on the sequence of `Computed` events.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Event {
+    /// Node id.
+    pub node: String,
+    /// Subject, for per-subject nodes.
+    pub partition: Option<String>,
+    /// What happened.
+    pub outcome: Outcome,
+    /// Why it was computed (or why it failed).
+    pub reason: Option<String>,
+    /// Wall time in milliseconds.
+    pub wall_ms: u64,
+}
+
+/// Receives progress while a run goes on. All methods have empty defaults.
+pub trait Progress: Sync {
+    /// A node starts computing `parts` partitions.
+    fn started(&self, node: &str, parts: usize) {
+        let _ = (node, parts);
+    }
+    /// Progress of a running node in [0, 1].
+    fn progress(&self, node: &str, fraction: f64) {
+        let _ = (node, fraction);
+    }
+    /// An event happened.
+    fn event(&self, event: &Event) {
+        let _ = event;
+    }
+}
+
+/// A progress sink that ignores everything.
+pub struct Quiet;
+impl Progress for Quiet {}
+
+/// How to run.
+pub struct RunOptions<'a> {
+    /// Total threads for the run (nodes in parallel times threads inside a node never
+    /// exceeds this).
+    pub threads: usize,
+    /// The cache.
+    pub cache: Cache,
+    /// Where run records go (`None`: none written).
+    pub runs_dir: Option<PathBuf>,
+    /// Previous run record of this graph, to say why nodes rerun.
+    pub previous: Option<RunRecord>,
+    /// Progress sink.
+    pub progress: &'a dyn Progress,
+    /// Whether to write the `[[export]]` files.
+    pub exports: bool,
+}
+
+/// The result of a run.
+#[derive(Debug)]
+pub struct RunReport {
+    /// Every event in the order it happened.
+    pub events: Vec<Event>,
+    /// The record written (or that would have been).
+    pub record: RunRecord,
+    /// Where the record was written.
+    pub record_path: Option<PathBuf>,
+    /// Failures: (node, message).
+    pub failures: Vec<(String, String)>,
+    /// Corrupt cache entries found (and recomputed): (node, reason).
+    pub corrupt: Vec<(String, String)>,
+    /// Outputs of every node that finished, for reading after the run.
+    pub outputs: Outputs,
+}
+
+impl RunReport {
+    /// Node ids (with subject) that were computed, in order.
+    pub fn computed(&self) -> Vec<String> {
+        self.events
+            .iter()
+            .filter(|e| e.outcome == Outcome::Computed)
+            .map(|e| match &e.partition {
+                Some(p) => format!("{}[{p}]", e.node),
+                None => e.node.clone(),
+            })
+            .collect()
+    }
+
+    /// Whether every node succeeded.
+    pub fn ok(&self) -> bool {
+        self.failures.is_empty()
+    }
+}
+
+/// Read access to node outputs after a run.
+#[derive(Debug, Clone, Default)]
+pub struct Outputs {
+    cache: Option<Cache>,
+    ports: BTreeMap<(String, String), Arc<PortState>>,
+}
+
+impl Outputs {
+    /// The table on `node.port` (loaded from the cache if needed).
+    pub fn get(&self, node: &str, port: &str) -> Result<Arc<RecordBatch>, String> {
+        let st = self
+            .ports
+            .get(&(node.to_string(), port.to_string()))
+            .ok_or_else(|| format!("no output `{node}.{port}` in this run"))?;
+        let cache = self.cache.as_ref().ok_or("no cache")?;
+        st.load(cache).map_err(|e| e.to_string())
+    }
+}
+
+impl std::fmt::Debug for Cache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Cache({})", self.root().display())
+    }
+}
+
+/// Where one output port's data lives.
+#[derive(Debug)]
+pub struct PortState {
+    port: String,
+    source: Source,
+    /// Key used by whole-table consumers.
+    whole_key: String,
+    /// Subject -> digest, for tables split by subject.
+    digests: Option<BTreeMap<String, String>>,
+    loaded: OnceLock<Arc<RecordBatch>>,
+}
+
+#[derive(Debug)]
+enum Source {
+    Whole(Manifest),
+    Parts(Vec<(String, Manifest)>),
+}
+
+impl PortState {
+    fn load(&self, cache: &Cache) -> Result<Arc<RecordBatch>, CacheError> {
+        if let Some(b) = self.loaded.get() {
+            return Ok(Arc::clone(b));
+        }
+        let batch = match &self.source {
+            Source::Whole(m) => cache.load(m, &self.port)?,
+            Source::Parts(parts) => {
+                let mut batches = Vec::with_capacity(parts.len());
+                for (_, m) in parts {
+                    batches.push(cache.load(m, &self.port)?);
+                }
+                if batches.is_empty() {
+                    return Err(CacheError::Corrupt { key: self.whole_key.clone(), reason: "no partitions".into() });
+                }
+                let schema = batches[0].schema();
+                table::concat(&schema, &batches).map_err(|e| CacheError::Corrupt {
+                    key: self.whole_key.clone(),
+                    reason: format!("partitions do not concatenate: {e}"),
+                })?
+            }
+        };
+        let arc = Arc::new(batch);
+        let _ = self.loaded.set(Arc::clone(&arc));
+        Ok(arc)
+    }
+
+    fn load_part(&self, cache: &Cache, subject: &str) -> Result<Arc<RecordBatch>, CacheError> {
+        if let Source::Parts(parts) = &self.source {
+            if let Some((_, m)) = parts.iter().find(|(s, _)| s == subject) {
+                return Ok(Arc::new(cache.load(m, &self.port)?));
+            }
+        }
+        let whole = self.load(cache)?;
+        table::filter_subject(&whole, subject)
+            .map(Arc::new)
+            .map_err(|e| CacheError::Corrupt { key: self.whole_key.clone(), reason: e.to_string() })
+    }
+}
+
+/// Key material of one node computed before it runs.
+struct Plan {
+    /// Whole-node key, or per-subject keys.
+    units: Vec<Unit>,
+    params_hash: String,
+    input_keys: Vec<String>,
+    partitioned: bool,
+}
+
+struct Unit {
+    subject: Option<String>,
+    key: String,
+}
+
+type Done = (usize, Result<NodeDone, String>);
+
+struct NodeDone {
+    ports: Vec<Arc<PortState>>,
+    record: NodeRecord,
+}
+
+/// Runs a checked graph.
+pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunReport {
+    let started = Instant::now();
+    let started_wall = std::time::SystemTime::now();
+    let n = graph.nodes.len();
+    let threads = opts.threads.max(1);
+    let mut dependents: Vec<Vec<usize>> = vec![Vec::new(); n];
+    let mut waiting: Vec<usize> = vec![0; n];
+    for (i, node) in graph.nodes.iter().enumerate() {
+        let producers: BTreeSet<usize> = node.inputs.values().map(|(j, _)| *j).collect();
+        waiting[i] = producers.len();
+        for j in producers {
+            dependents[j].push(i);
+        }
+    }
+    let states: Vec<OnceLock<Vec<Arc<PortState>>>> = (0..n).map(|_| OnceLock::new()).collect();
+    let mut records: Vec<Option<NodeRecord>> = (0..n).map(|_| None).collect();
+    let events = Mutex::new(Vec::new());
+    let emit = |e: Event| {
+        opts.progress.event(&e);
+        events.lock().expect("event log").push(e);
+    };
+    let mut failures = Vec::new();
+    let mut corrupt_all = Vec::new();
+    let mut failed = vec![false; n];
+    let mut ready: BTreeSet<usize> = (0..n).filter(|&i| waiting[i] == 0).collect();
+    let mut to_launch: Vec<(usize, Plan)> = Vec::new();
+    let mut used_threads = 0usize;
+    let mut running: BTreeMap<usize, usize> = BTreeMap::new();
+
+    std::thread::scope(|scope| {
+        let (tx, rx) = mpsc::channel::<Done>();
+        loop {
+            // Plan ready nodes; finish the fully cached ones right here.
+            while let Some(i) = ready.pop_first() {
+                let node = &graph.nodes[i];
+                if node.inputs.values().any(|(j, _)| failed[*j]) {
+                    failed[i] = true;
+                    emit(Event {
+                        node: node.id.clone(),
+                        partition: None,
+                        outcome: Outcome::Skipped,
+                        reason: Some("an input failed".into()),
+                        wall_ms: 0,
+                    });
+                    records[i] = Some(NodeRecord::skipped(node));
+                    for &d in &dependents[i] {
+                        waiting[d] -= 1;
+                        if waiting[d] == 0 {
+                            ready.insert(d);
+                        }
+                    }
+                    continue;
+                }
+                let inputs = input_states(graph, i, &states);
+                match plan_node(node, &inputs) {
+                    Err(msg) => {
+                        failed[i] = true;
+                        failures.push((node.id.clone(), msg.clone()));
+                        emit(Event {
+                            node: node.id.clone(),
+                            partition: None,
+                            outcome: Outcome::Failed,
+                            reason: Some(msg.clone()),
+                            wall_ms: 0,
+                        });
+                        records[i] = Some(NodeRecord::failed(node, msg));
+                        for &d in &dependents[i] {
+                            waiting[d] -= 1;
+                            if waiting[d] == 0 {
+                                ready.insert(d);
+                            }
+                        }
+                    }
+                    Ok(plan) => {
+                        let hits: Vec<Lookup> = plan.units.iter().map(|u| opts.cache.lookup(&u.key)).collect();
+                        if hits.iter().all(|h| matches!(h, Lookup::Hit(_))) {
+                            let manifests: Vec<Manifest> = hits
+                                .into_iter()
+                                .map(|h| match h {
+                                    Lookup::Hit(m) => m,
+                                    _ => unreachable!(),
+                                })
+                                .collect();
+                            let ports = port_states(node, &plan, manifests.clone());
+                            for (u, _) in plan.units.iter().zip(&manifests) {
+                                emit(Event {
+                                    node: node.id.clone(),
+                                    partition: u.subject.clone(),
+                                    outcome: Outcome::Cached,
+                                    reason: None,
+                                    wall_ms: 0,
+                                });
+                            }
+                            records[i] = Some(NodeRecord::finished(
+                                node,
+                                &plan_keys(&plan),
+                                &plan.params_hash,
+                                &plan.input_keys,
+                                &ports,
+                                &manifests,
+                                0,
+                                0,
+                            ));
+                            let _ = states[i].set(ports);
+                            for &d in &dependents[i] {
+                                waiting[d] -= 1;
+                                if waiting[d] == 0 {
+                                    ready.insert(d);
+                                }
+                            }
+                        } else {
+                            for (u, h) in plan.units.iter().zip(&hits) {
+                                if let Lookup::Corrupt(reason) = h {
+                                    let who = match &u.subject {
+                                        Some(s) => format!("{}[{s}]", node.id),
+                                        None => node.id.clone(),
+                                    };
+                                    corrupt_all.push((who, reason.clone()));
+                                }
+                            }
+                            to_launch.push((i, plan));
+                        }
+                    }
+                }
+            }
+            // Launch computations while threads are free.
+            while !to_launch.is_empty() && used_threads < threads {
+                let free = threads - used_threads;
+                let t = (free / to_launch.len()).max(1);
+                let (i, plan) = to_launch.remove(0);
+                used_threads += t;
+                running.insert(i, t);
+                let inputs = input_states(graph, i, &states);
+                let tx = tx.clone();
+                let node = &graph.nodes[i];
+                let prev = opts.previous.as_ref().and_then(|r| r.nodes.iter().find(|x| x.node == node.id)).cloned();
+                let cache = opts.cache.clone();
+                let corrupt_here: Vec<(String, String)> = corrupt_all
+                    .iter()
+                    .filter(|(w, _)| w == &node.id || w.starts_with(&format!("{}[", node.id)))
+                    .cloned()
+                    .collect();
+                let emit = &emit;
+                scope.spawn(move || {
+                    let r = compute_node(
+                        node,
+                        registry,
+                        &plan,
+                        &inputs,
+                        &cache,
+                        t,
+                        opts.progress,
+                        prev.as_ref(),
+                        &corrupt_here,
+                        emit,
+                    );
+                    let _ = tx.send((i, r));
+                });
+            }
+            if running.is_empty() && ready.is_empty() && to_launch.is_empty() {
+                break;
+            }
+            if running.is_empty() {
+                continue;
+            }
+            let (i, res) = rx.recv().expect("workers report");
+            used_threads -= running.remove(&i).unwrap_or(0);
+            let node = &graph.nodes[i];
+            match res {
+                Ok(done) => {
+                    records[i] = Some(done.record);
+                    let _ = states[i].set(done.ports);
+                }
+                Err(msg) => {
+                    failed[i] = true;
+                    failures.push((node.id.clone(), msg.clone()));
+                    records[i] = Some(NodeRecord::failed(node, msg));
+                }
+            }
+            for &d in &dependents[i] {
+                waiting[d] -= 1;
+                if waiting[d] == 0 {
+                    ready.insert(d);
+                }
+            }
+        }
+    });
+
+    // Exports.
+    let mut outputs = Outputs { cache: Some(opts.cache.clone()), ports: BTreeMap::new() };
+    for (i, node) in graph.nodes.iter().enumerate() {
+        if let Some(ports) = states[i].get() {
+            for p in ports {
+                outputs.ports.insert((node.id.clone(), p.port.clone()), Arc::clone(p));
+            }
+        }
+    }
+    let mut exported = Vec::new();
+    if opts.exports {
+        for ex in &graph.exports {
+            let node = &graph.nodes[ex.node];
+            if failed[ex.node] {
+                continue;
+            }
+            match outputs.get(&node.id, &ex.port).and_then(|b| table::write_table(&ex.path, &b)) {
+                Ok(()) => exported.push(ex.path.display().to_string()),
+                Err(e) => failures.push((node.id.clone(), format!("export to {}: {e}", ex.path.display()))),
+            }
+        }
+    }
+
+    let events = events.into_inner().expect("event log");
+    let record = RunRecord::new(
+        graph,
+        started_wall,
+        started.elapsed().as_millis() as u64,
+        threads,
+        records.into_iter().flatten().collect(),
+        exported,
+    );
+    let record_path = opts.runs_dir.as_ref().and_then(|dir| record.write(dir).ok());
+    RunReport { events, record, record_path, failures, corrupt: corrupt_all, outputs }
+}
+
+fn input_states(graph: &Graph, i: usize, states: &[OnceLock<Vec<Arc<PortState>>>]) -> BTreeMap<String, Arc<PortState>> {
+    let mut out = BTreeMap::new();
+    for (port, (j, sp)) in &graph.nodes[i].inputs {
+        if let Some(ports) = states[*j].get() {
+            if let Some(st) = ports.iter().find(|p| &p.port == sp) {
+                out.insert(port.clone(), Arc::clone(st));
+            }
+        }
+    }
+    out
+}
+
+fn plan_keys(plan: &Plan) -> Vec<(Option<String>, String)> {
+    plan.units.iter().map(|u| (u.subject.clone(), u.key.clone())).collect()
+}
+
+/// Computes the key(s) of a node from its parameters, its inputs' keys and the content
+/// of the files it reads.
+fn plan_node(node: &Node, inputs: &BTreeMap<String, Arc<PortState>>) -> Result<Plan, String> {
+    let op = &node.op;
+    let mut ph = KeyHasher::new("params");
+    ph.value(&toml::Value::Table(node.params.values().clone()));
+    let params_hash = ph.finish_hex();
+    let mut file_hashes = Vec::new();
+    for p in &node.reads {
+        let h = hash_path(p).map_err(|e| format!("cannot read {}: {e}", p.display()))?;
+        file_hashes.push((p.display().to_string(), h));
+    }
+    let input_keys: Vec<String> = inputs.iter().map(|(p, s)| format!("{p}={}", s.whole_key)).collect();
+    let base = |h: &mut KeyHasher| {
+        h.u64(u64::from(crate::cache::FORMAT));
+        h.str(op.name());
+        h.u64(u64::from(op.version()));
+        h.value(&toml::Value::Table(node.params.values().clone()));
+        h.usize(file_hashes.len());
+        for (_, fh) in &file_hashes {
+            h.str(fh);
+        }
+    };
+    let subjects: Option<BTreeSet<String>> = if op.partition() == Partition::PerSubject {
+        let mut any = false;
+        let mut set = BTreeSet::new();
+        for st in inputs.values() {
+            if let Some(d) = &st.digests {
+                any = true;
+                set.extend(d.keys().cloned());
+            }
+        }
+        (any && !set.is_empty()).then_some(set)
+    } else {
+        None
+    };
+    match subjects {
+        None => {
+            let mut h = KeyHasher::new("node");
+            base(&mut h);
+            h.usize(inputs.len());
+            for (p, s) in inputs {
+                h.str(p);
+                h.str(&s.whole_key);
+            }
+            Ok(Plan {
+                units: vec![Unit { subject: None, key: h.finish_hex() }],
+                params_hash,
+                input_keys,
+                partitioned: false,
+            })
+        }
+        Some(subjects) => {
+            let units = subjects
+                .into_iter()
+                .map(|s| {
+                    let mut h = KeyHasher::new("node-partition");
+                    base(&mut h);
+                    h.str(&s);
+                    h.usize(inputs.len());
+                    for (p, st) in inputs {
+                        h.str(p);
+                        match &st.digests {
+                            Some(d) => match d.get(&s) {
+                                Some(dg) => h.str(dg),
+                                None => h.str("absent"),
+                            },
+                            None => h.str(&st.whole_key),
+                        }
+                    }
+                    Unit { subject: Some(s), key: h.finish_hex() }
+                })
+                .collect();
+            Ok(Plan { units, params_hash, input_keys, partitioned: true })
+        }
+    }
+}
+
+fn port_states(node: &Node, plan: &Plan, manifests: Vec<Manifest>) -> Vec<Arc<PortState>> {
+    node.output_decls
+        .iter()
+        .map(|d| {
+            if plan.partitioned {
+                let parts: Vec<(String, Manifest)> = plan
+                    .units
+                    .iter()
+                    .zip(manifests.iter())
+                    .map(|(u, m)| (u.subject.clone().unwrap_or_default(), m.clone()))
+                    .collect();
+                let mut h = KeyHasher::new("port-parts");
+                h.str(&d.name);
+                h.usize(parts.len());
+                let mut digests = BTreeMap::new();
+                for (s, m) in &parts {
+                    h.str(s);
+                    h.str(&m.key);
+                    // Only subjects that actually have rows on this port.
+                    if m.ports.get(&d.name).is_some_and(|p| p.partitions.is_some()) {
+                        let mut dh = KeyHasher::new("part-digest");
+                        dh.str(&m.key);
+                        dh.str(&d.name);
+                        digests.insert(s.clone(), dh.finish_hex());
+                    }
+                }
+                let any_subject_col =
+                    parts.iter().any(|(_, m)| m.ports.get(&d.name).is_some_and(|p| p.partitions.is_some()));
+                Arc::new(PortState {
+                    port: d.name.clone(),
+                    source: Source::Parts(parts),
+                    whole_key: h.finish_hex(),
+                    digests: any_subject_col.then_some(digests),
+                    loaded: OnceLock::new(),
+                })
+            } else {
+                let m = manifests[0].clone();
+                let mut h = KeyHasher::new("port");
+                h.str(&m.key);
+                h.str(&d.name);
+                let digests = m.ports.get(&d.name).and_then(|p| p.partitions.clone());
+                Arc::new(PortState {
+                    port: d.name.clone(),
+                    source: Source::Whole(m),
+                    whole_key: h.finish_hex(),
+                    digests,
+                    loaded: OnceLock::new(),
+                })
+            }
+        })
+        .collect()
+}
+
+fn why(prev: Option<&NodeRecord>, node: &Node, plan: &Plan, corrupt: Option<&String>) -> String {
+    if let Some(c) = corrupt {
+        return format!("corrupt cache entry recomputed ({c})");
+    }
+    let Some(p) = prev else {
+        return "not in cache (no previous run of this node)".into();
+    };
+    if p.op_version != node.op.version() {
+        return format!("op version changed ({} -> {})", p.op_version, node.op.version());
+    }
+    if p.params_hash != plan.params_hash {
+        return "parameter changed".into();
+    }
+    if p.input_keys != plan.input_keys {
+        return "input changed".into();
+    }
+    if p.file_keys_changed(&plan_keys(plan)) {
+        return "input file changed".into();
+    }
+    "cache miss".into()
+}
+
+#[allow(clippy::too_many_arguments)]
+fn compute_node(
+    node: &Node,
+    registry: &Registry,
+    plan: &Plan,
+    inputs: &BTreeMap<String, Arc<PortState>>,
+    cache: &Cache,
+    threads: usize,
+    progress: &dyn Progress,
+    prev: Option<&NodeRecord>,
+    corrupt: &[(String, String)],
+    emit: &(dyn Fn(Event) + Sync),
+) -> Result<NodeDone, String> {
+    let _span = tracing::info_span!("node", id = %node.id, op = node.op.name()).entered();
+    let t0 = Instant::now();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("faceflow-{i}"))
+        .build()
+        .map_err(|e| format!("cannot start threads: {e}"))?;
+    let todo = plan.units.len();
+    progress.started(&node.id, todo);
+    let mut manifests = Vec::with_capacity(todo);
+    let mut computed_ms = 0;
+    for (ui, unit) in plan.units.iter().enumerate() {
+        let who = match &unit.subject {
+            Some(s) => format!("{}[{s}]", node.id),
+            None => node.id.clone(),
+        };
+        // One computation per key across processes.
+        let _lock = cache.lock(&unit.key).map_err(|e| e.to_string())?;
+        if let Lookup::Hit(m) = cache.lookup(&unit.key) {
+            emit(Event {
+                node: node.id.clone(),
+                partition: unit.subject.clone(),
+                outcome: Outcome::Cached,
+                reason: None,
+                wall_ms: 0,
+            });
+            manifests.push(m);
+            continue;
+        }
+        let reason = why(prev, node, plan, corrupt.iter().find(|(w, _)| w == &who).map(|(_, r)| r));
+        let u0 = Instant::now();
+        let mut tables = BTreeMap::new();
+        for (port, st) in inputs {
+            let b = match &unit.subject {
+                Some(s) if st.digests.is_some() => st.load_part(cache, s),
+                _ => st.load(cache),
+            }
+            .map_err(|e| format!("input `{port}`: {e}"))?;
+            tables.insert(port.clone(), b);
+        }
+        let inputs_v = Inputs::new(tables);
+        let node_id = node.id.clone();
+        let frac = move |f: f64| progress.progress(&node_id, (ui as f64 + f) / todo as f64);
+        let ctx = RunCtx {
+            node: &node.id,
+            params: &node.params,
+            threads,
+            partition: unit.subject.as_deref(),
+            progress: &frac,
+        };
+        let result: Result<crate::op::Outputs, OpError> = pool.install(|| {
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| node.op.run(&ctx, &inputs_v))).unwrap_or_else(
+                |p| {
+                    let msg = p
+                        .downcast_ref::<String>()
+                        .cloned()
+                        .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+                        .unwrap_or_else(|| "panic".into());
+                    Err(OpError::new(format!("internal error (a bug in op `{}`): {msg}", node.op.name())))
+                },
+            )
+        });
+        let outputs = match result {
+            Ok(o) => o,
+            Err(e) => {
+                let msg = format!("node `{who}` (op `{}`) failed: {}", node.op.name(), e.message);
+                emit(Event {
+                    node: node.id.clone(),
+                    partition: unit.subject.clone(),
+                    outcome: Outcome::Failed,
+                    reason: Some(msg.clone()),
+                    wall_ms: u0.elapsed().as_millis() as u64,
+                });
+                return Err(msg);
+            }
+        };
+        let ports = check_outputs(node, registry, &who, &outputs)?;
+        let ms = u0.elapsed().as_millis() as u64;
+        computed_ms += ms;
+        let m = cache
+            .store(&unit.key, node.op.name(), &node.id, unit.subject.as_deref(), &ports, ms)
+            .map_err(|e| format!("node `{who}`: cannot store result: {e}"))?;
+        emit(Event {
+            node: node.id.clone(),
+            partition: unit.subject.clone(),
+            outcome: Outcome::Computed,
+            reason: Some(reason),
+            wall_ms: ms,
+        });
+        manifests.push(m);
+    }
+    let ports = port_states(node, plan, manifests.clone());
+    let record = NodeRecord::finished(
+        node,
+        &plan_keys(plan),
+        &plan.params_hash,
+        &plan.input_keys,
+        &ports,
+        &manifests,
+        t0.elapsed().as_millis() as u64,
+        computed_ms,
+    );
+    Ok(NodeDone { ports, record })
+}
+
+use crate::cache::PortData as PortRow;
+
+/// Every declared output present, nothing undeclared, each matching its kind's schema.
+fn check_outputs<'a>(
+    node: &Node,
+    registry: &Registry,
+    who: &str,
+    outputs: &'a crate::op::Outputs,
+) -> Result<Vec<PortRow<'a>>, String> {
+    let mut rows = Vec::new();
+    for d in &node.output_decls {
+        let Some(b) = outputs.get(&d.name) else {
+            return Err(format!(
+                "node `{who}` (op `{}`) produced no output `{}` (a bug in the op)",
+                node.op.name(),
+                d.name
+            ));
+        };
+        if let Some(kind) = registry.kind(&d.kind) {
+            kind.check(b.schema_ref()).map_err(|e| {
+                format!(
+                    "node `{who}` (op `{}`): output `{}` does not match kind `{}`: {e}",
+                    node.op.name(),
+                    d.name,
+                    d.kind
+                )
+            })?;
+        }
+        let digests = table::partition_digests(b).map_err(|e| format!("node `{who}`: {e}"))?;
+        rows.push((d.name.clone(), b, digests));
+    }
+    for k in outputs.keys() {
+        if !node.output_decls.iter().any(|d| &d.name == k) {
+            return Err(format!(
+                "node `{who}` (op `{}`) produced undeclared output `{k}` (a bug in the op)",
+                node.op.name()
+            ));
+        }
+    }
+    Ok(rows)
+}

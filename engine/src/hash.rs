@@ -1,0 +1,203 @@
+//! Canonical, length-prefixed, type-tagged hashing for cache keys.
+//!
+//! Every field is written as a one-byte type tag followed by a fixed-width value or a
+//! length and the bytes, so two different sequences of fields can never encode to the
+//! same bytes ("ab"+"c" and "a"+"bc" differ). Floats are hashed by their bits; tables by
+//! sorted keys; nested values in full.
+
+use std::io::Read;
+use std::path::Path;
+
+/// A blake3 hasher that only accepts tagged fields.
+pub struct KeyHasher(blake3::Hasher);
+
+const T_STR: u8 = 1;
+const T_U64: u8 = 2;
+const T_I64: u8 = 3;
+const T_F64: u8 = 4;
+const T_BOOL: u8 = 5;
+const T_BYTES: u8 = 6;
+const T_ARRAY: u8 = 7;
+const T_TABLE: u8 = 8;
+const T_DATETIME: u8 = 9;
+const T_DOMAIN: u8 = 10;
+
+impl KeyHasher {
+    /// A hasher for one purpose; the domain string separates key families.
+    pub fn new(domain: &str) -> KeyHasher {
+        let mut h = KeyHasher(blake3::Hasher::new());
+        h.tagged(T_DOMAIN, domain.as_bytes());
+        h
+    }
+
+    fn tagged(&mut self, tag: u8, bytes: &[u8]) {
+        self.0.update(&[tag]);
+        self.0.update(&(bytes.len() as u64).to_le_bytes());
+        self.0.update(bytes);
+    }
+
+    /// A string.
+    pub fn str(&mut self, s: &str) {
+        self.tagged(T_STR, s.as_bytes());
+    }
+
+    /// Raw bytes.
+    pub fn bytes(&mut self, b: &[u8]) {
+        self.tagged(T_BYTES, b);
+    }
+
+    /// An unsigned integer.
+    pub fn u64(&mut self, v: u64) {
+        self.0.update(&[T_U64]);
+        self.0.update(&v.to_le_bytes());
+    }
+
+    /// A length or count.
+    pub fn usize(&mut self, v: usize) {
+        self.u64(v as u64);
+    }
+
+    /// A TOML value, recursively, in canonical form.
+    pub fn value(&mut self, v: &toml::Value) {
+        match v {
+            toml::Value::String(s) => self.str(s),
+            toml::Value::Integer(i) => {
+                self.0.update(&[T_I64]);
+                self.0.update(&i.to_le_bytes());
+            }
+            toml::Value::Float(f) => {
+                self.0.update(&[T_F64]);
+                // -0.0 and 0.0 are the same parameter value.
+                let f = if *f == 0.0 { 0.0 } else { *f };
+                self.0.update(&f.to_bits().to_le_bytes());
+            }
+            toml::Value::Boolean(b) => {
+                self.0.update(&[T_BOOL, u8::from(*b)]);
+            }
+            toml::Value::Datetime(d) => self.tagged(T_DATETIME, d.to_string().as_bytes()),
+            toml::Value::Array(a) => {
+                self.0.update(&[T_ARRAY]);
+                self.0.update(&(a.len() as u64).to_le_bytes());
+                for x in a {
+                    self.value(x);
+                }
+            }
+            toml::Value::Table(t) => {
+                self.0.update(&[T_TABLE]);
+                self.0.update(&(t.len() as u64).to_le_bytes());
+                let mut keys: Vec<&String> = t.keys().collect();
+                keys.sort();
+                for k in keys {
+                    self.str(k);
+                    self.value(&t[k]);
+                }
+            }
+        }
+    }
+
+    /// The hash as 64 hex digits.
+    pub fn finish_hex(&self) -> String {
+        self.0.finalize().to_hex().to_string()
+    }
+}
+
+/// Content hash of a file, or of a folder (every file below it, by sorted relative
+/// path, each path and content hashed). Symlinks are followed.
+pub fn hash_path(path: &Path) -> std::io::Result<String> {
+    let mut h = KeyHasher::new("path-content");
+    if path.is_dir() {
+        let mut files = Vec::new();
+        collect_files(path, path, &mut files)?;
+        files.sort();
+        h.usize(files.len());
+        for rel in files {
+            h.str(&rel);
+            h.str(&hash_file(&path.join(&rel))?);
+        }
+    } else {
+        h.str(&hash_file(path)?);
+    }
+    Ok(h.finish_hex())
+}
+
+fn collect_files(root: &Path, dir: &Path, out: &mut Vec<String>) -> std::io::Result<()> {
+    for entry in std::fs::read_dir(dir)? {
+        let entry = entry?;
+        let p = entry.path();
+        let name = entry.file_name();
+        // Hidden files and folders (e.g. .faceflow, .DS_Store) are not data.
+        if name.to_string_lossy().starts_with('.') {
+            continue;
+        }
+        if p.is_dir() {
+            collect_files(root, &p, out)?;
+        } else {
+            let rel = p.strip_prefix(root).unwrap_or(&p);
+            out.push(rel.to_string_lossy().replace('\\', "/"));
+        }
+    }
+    Ok(())
+}
+
+/// blake3 of a file's bytes, as hex.
+pub fn hash_file(path: &Path) -> std::io::Result<String> {
+    let mut f = std::fs::File::open(path)?;
+    let mut h = blake3::Hasher::new();
+    let mut buf = vec![0u8; 1 << 16];
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(h.finalize().to_hex().to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn h(f: impl FnOnce(&mut KeyHasher)) -> String {
+        let mut k = KeyHasher::new("t");
+        f(&mut k);
+        k.finish_hex()
+    }
+
+    #[test]
+    fn concatenation_is_unambiguous() {
+        assert_ne!(
+            h(|k| {
+                k.str("ab");
+                k.str("c")
+            }),
+            h(|k| {
+                k.str("a");
+                k.str("bc")
+            })
+        );
+    }
+
+    #[test]
+    fn types_are_tagged() {
+        assert_ne!(h(|k| k.value(&toml::Value::Integer(1))), h(|k| k.value(&toml::Value::Float(1.0))));
+        assert_ne!(h(|k| k.value(&toml::Value::String("1".into()))), h(|k| k.value(&toml::Value::Integer(1))));
+    }
+
+    #[test]
+    fn nested_tables_hash_in_full_and_in_key_order() {
+        let a: toml::Value =
+            toml::from_str::<toml::Table>("x = { y = { z = [1, 2, { w = 3 }] }, a = 1 }").unwrap().into();
+        let b: toml::Value =
+            toml::from_str::<toml::Table>("x = { a = 1, y = { z = [1, 2, { w = 3 }] } }").unwrap().into();
+        let c: toml::Value =
+            toml::from_str::<toml::Table>("x = { a = 1, y = { z = [1, 2, { w = 4 }] } }").unwrap().into();
+        assert_eq!(h(|k| k.value(&a)), h(|k| k.value(&b)));
+        assert_ne!(h(|k| k.value(&a)), h(|k| k.value(&c)));
+    }
+
+    #[test]
+    fn floats_hash_by_bits() {
+        assert_ne!(h(|k| k.value(&toml::Value::Float(0.1 + 0.2))), h(|k| k.value(&toml::Value::Float(0.3))));
+    }
+}

@@ -1,0 +1,505 @@
+//! The op interface: what every stage declares (ports, parameters, version) and runs.
+//!
+//! The engine knows nothing about what an op computes. An op sees its parameters and
+//! its input tables, and returns its output tables; it knows nothing about TOML files,
+//! the cache or the scheduler.
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow_array::RecordBatch;
+use arrow_schema::{ArrowError, DataType};
+
+/// How an op's work divides.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Partition {
+    /// One run over all rows of all inputs.
+    Whole,
+    /// One run per value of the `subject` column of the inputs: the engine splits the
+    /// inputs, caches one entry per subject (keyed by that subject's inputs only) and
+    /// concatenates the outputs in subject order.
+    PerSubject,
+}
+
+/// The name of the partition key column.
+pub const PARTITION_COLUMN: &str = "subject";
+
+/// The type a column of a port kind must have.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ColType {
+    /// Exactly this Arrow type.
+    Exact(DataType),
+    /// `List<Float64>`, `LargeList<Float64>` or `FixedSizeList<Float64>`.
+    FloatList,
+    /// Any type.
+    Any,
+}
+
+impl ColType {
+    /// Whether a concrete Arrow type satisfies this column type.
+    pub fn accepts(&self, dt: &DataType) -> bool {
+        match self {
+            ColType::Exact(t) => t == dt,
+            ColType::FloatList => match dt {
+                DataType::List(f) | DataType::LargeList(f) | DataType::FixedSizeList(f, _) => {
+                    f.data_type() == &DataType::Float64
+                }
+                _ => false,
+            },
+            ColType::Any => true,
+        }
+    }
+}
+
+impl fmt::Display for ColType {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ColType::Exact(t) => write!(f, "{t}"),
+            ColType::FloatList => write!(f, "List<Float64> or FixedSizeList<Float64>"),
+            ColType::Any => write!(f, "any"),
+        }
+    }
+}
+
+/// One column that a port kind requires.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ColumnSpec {
+    /// Column name.
+    pub name: &'static str,
+    /// Its type.
+    pub ty: ColType,
+    /// What it holds, with units.
+    pub doc: &'static str,
+}
+
+/// Which columns beyond the required ones a port kind allows.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ExtraColumns {
+    /// Any further columns.
+    Allowed,
+    /// Further columns must be named `<prefix>0`, `<prefix>1`, ... and have this type.
+    Numbered {
+        /// Name prefix, e.g. `x`.
+        prefix: &'static str,
+        /// Their type.
+        ty: DataType,
+    },
+}
+
+/// A kind of table that flows between ports: a name and the Arrow schema it promises.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PortKind {
+    /// Kind name, used in graph files (e.g. `points`).
+    pub name: &'static str,
+    /// What one row is.
+    pub doc: &'static str,
+    /// Required columns, in order.
+    pub columns: Vec<ColumnSpec>,
+    /// What else may appear.
+    pub extra: ExtraColumns,
+}
+
+/// The kind that accepts any table.
+pub const ANY_KIND: &str = "table";
+
+impl PortKind {
+    /// Checks a table against this kind; the error names the column.
+    pub fn check(&self, schema: &arrow_schema::Schema) -> Result<(), String> {
+        for c in &self.columns {
+            match schema.field_with_name(c.name) {
+                Ok(f) => {
+                    if !c.ty.accepts(f.data_type()) {
+                        return Err(format!(
+                            "column `{}` has type {} but kind `{}` requires {}",
+                            c.name,
+                            f.data_type(),
+                            self.name,
+                            c.ty
+                        ));
+                    }
+                }
+                Err(_) => {
+                    let have: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
+                    return Err(format!(
+                        "missing column `{}` required by kind `{}` (columns present: {})",
+                        c.name,
+                        self.name,
+                        have.join(", ")
+                    ));
+                }
+            }
+        }
+        if let ExtraColumns::Numbered { prefix, ty } = &self.extra {
+            let extra: Vec<_> =
+                schema.fields().iter().filter(|f| !self.columns.iter().any(|c| c.name == f.name())).collect();
+            for (i, f) in extra.iter().enumerate() {
+                let want = format!("{prefix}{i}");
+                if f.name() != &want || f.data_type() != ty {
+                    return Err(format!(
+                        "kind `{}` expects numbered columns {prefix}0..{prefix}{} of type {ty}; found `{}` of type {}",
+                        self.name,
+                        extra.len().saturating_sub(1),
+                        f.name(),
+                        f.data_type()
+                    ));
+                }
+            }
+            if extra.is_empty() {
+                return Err(format!("kind `{}` needs at least one column `{prefix}0`", self.name));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A declared input or output port.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PortDecl {
+    /// Port name, as written in `in = { NAME = "node.port" }`.
+    pub name: String,
+    /// Kind name (see [`PortKind`]).
+    pub kind: String,
+    /// What flows through it.
+    pub doc: String,
+    /// Inputs only: whether the port may be left unconnected.
+    pub optional: bool,
+}
+
+impl PortDecl {
+    /// A required port.
+    pub fn new(name: &str, kind: &str, doc: &str) -> PortDecl {
+        PortDecl { name: name.into(), kind: kind.into(), doc: doc.into(), optional: false }
+    }
+
+    /// An input port that may be left unconnected.
+    pub fn optional(name: &str, kind: &str, doc: &str) -> PortDecl {
+        PortDecl { optional: true, ..PortDecl::new(name, kind, doc) }
+    }
+}
+
+/// What a path parameter points at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PathRole {
+    /// A file the op reads: must exist; its content goes into the cache key.
+    InputFile,
+    /// A folder the op reads: must exist; its whole content goes into the cache key.
+    InputDir,
+    /// A file or folder the op reads, either: must exist; content goes into the key.
+    Input,
+    /// Something the op writes; not checked, not hashed.
+    Output,
+}
+
+/// The type of a parameter.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ParamTy {
+    /// `true` or `false`.
+    Bool,
+    /// An integer, optionally bounded (inclusive).
+    Int {
+        /// Smallest allowed value.
+        min: Option<i64>,
+        /// Largest allowed value.
+        max: Option<i64>,
+    },
+    /// A float (integers are accepted and converted), optionally bounded (inclusive).
+    Float {
+        /// Smallest allowed value.
+        min: Option<f64>,
+        /// Largest allowed value.
+        max: Option<f64>,
+    },
+    /// Any string.
+    Str,
+    /// One of a fixed set of strings.
+    Choice(Vec<&'static str>),
+    /// A path, relative to the graph file that sets it.
+    Path(PathRole),
+    /// An array of values of one type.
+    List(Box<ParamTy>),
+    /// A table (structure checked by the op itself).
+    Table,
+    /// Any of several types (e.g. an integer or `"auto"`).
+    OneOf(Vec<ParamTy>),
+}
+
+impl fmt::Display for ParamTy {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ParamTy::Bool => write!(f, "bool"),
+            ParamTy::Int { min, max } => {
+                write!(f, "integer")?;
+                fmt_range(f, min.map(|v| v as f64), max.map(|v| v as f64))
+            }
+            ParamTy::Float { min, max } => {
+                write!(f, "float")?;
+                fmt_range(f, *min, *max)
+            }
+            ParamTy::Str => write!(f, "string"),
+            ParamTy::Choice(c) => {
+                let q: Vec<String> = c.iter().map(|s| format!("\"{s}\"")).collect();
+                write!(f, "one of {}", q.join(", "))
+            }
+            ParamTy::Path(PathRole::Output) => write!(f, "path (written)"),
+            ParamTy::Path(_) => write!(f, "path (read)"),
+            ParamTy::List(t) => write!(f, "array of {t}"),
+            ParamTy::Table => write!(f, "table"),
+            ParamTy::OneOf(ts) => {
+                let s: Vec<String> = ts.iter().map(|t| t.to_string()).collect();
+                write!(f, "{}", s.join(" or "))
+            }
+        }
+    }
+}
+
+fn fmt_range(f: &mut fmt::Formatter<'_>, min: Option<f64>, max: Option<f64>) -> fmt::Result {
+    match (min, max) {
+        (Some(a), Some(b)) => write!(f, " in [{a}, {b}]"),
+        (Some(a), None) => write!(f, " >= {a}"),
+        (None, Some(b)) => write!(f, " <= {b}"),
+        (None, None) => Ok(()),
+    }
+}
+
+/// A declared parameter.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamDecl {
+    /// Parameter name.
+    pub name: &'static str,
+    /// Its type.
+    pub ty: ParamTy,
+    /// Its default; `None` makes the parameter required.
+    pub default: Option<toml::Value>,
+    /// What it controls, with units and the reason for the default.
+    pub doc: &'static str,
+}
+
+impl ParamDecl {
+    /// A parameter with a default.
+    pub fn new(name: &'static str, ty: ParamTy, default: impl Into<toml::Value>, doc: &'static str) -> Self {
+        ParamDecl { name, ty, default: Some(default.into()), doc }
+    }
+
+    /// A parameter the graph file must set.
+    pub fn required(name: &'static str, ty: ParamTy, doc: &'static str) -> Self {
+        ParamDecl { name, ty, default: None, doc }
+    }
+}
+
+/// An op's parameters after validation: every declared parameter present (defaults
+/// filled in), integers given for floats converted, paths as written.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Params {
+    values: toml::Table,
+    base_dir: PathBuf,
+}
+
+impl Params {
+    /// Builds parameters from already-checked values. `base_dir` is the folder of the
+    /// graph file that set them, against which relative paths resolve.
+    pub fn new(values: toml::Table, base_dir: PathBuf) -> Params {
+        Params { values, base_dir }
+    }
+
+    /// All values, canonical.
+    pub fn values(&self) -> &toml::Table {
+        &self.values
+    }
+
+    /// The folder relative paths resolve against.
+    pub fn base_dir(&self) -> &Path {
+        &self.base_dir
+    }
+
+    /// A raw value.
+    pub fn get(&self, name: &str) -> Option<&toml::Value> {
+        self.values.get(name)
+    }
+
+    /// A float parameter.
+    pub fn f64(&self, name: &str) -> Result<f64, OpError> {
+        match self.values.get(name) {
+            Some(toml::Value::Float(v)) => Ok(*v),
+            Some(toml::Value::Integer(v)) => Ok(*v as f64),
+            _ => Err(OpError::new(format!("parameter `{name}` is not a number"))),
+        }
+    }
+
+    /// An integer parameter.
+    pub fn i64(&self, name: &str) -> Result<i64, OpError> {
+        match self.values.get(name) {
+            Some(toml::Value::Integer(v)) => Ok(*v),
+            _ => Err(OpError::new(format!("parameter `{name}` is not an integer"))),
+        }
+    }
+
+    /// A non-negative integer parameter as usize.
+    pub fn usize(&self, name: &str) -> Result<usize, OpError> {
+        let v = self.i64(name)?;
+        usize::try_from(v).map_err(|_| OpError::new(format!("parameter `{name}` is negative")))
+    }
+
+    /// A boolean parameter.
+    pub fn bool(&self, name: &str) -> Result<bool, OpError> {
+        match self.values.get(name) {
+            Some(toml::Value::Boolean(v)) => Ok(*v),
+            _ => Err(OpError::new(format!("parameter `{name}` is not a boolean"))),
+        }
+    }
+
+    /// A string parameter.
+    pub fn str(&self, name: &str) -> Result<&str, OpError> {
+        match self.values.get(name) {
+            Some(toml::Value::String(v)) => Ok(v),
+            _ => Err(OpError::new(format!("parameter `{name}` is not a string"))),
+        }
+    }
+
+    /// A path parameter resolved against the graph file's folder.
+    pub fn path(&self, name: &str) -> Result<PathBuf, OpError> {
+        let p = self.str(name)?;
+        Ok(self.base_dir.join(p))
+    }
+
+    /// Deserialises all parameters into an op's own typed struct.
+    pub fn parse<T: serde::de::DeserializeOwned>(&self) -> Result<T, OpError> {
+        toml::Value::Table(self.values.clone())
+            .try_into()
+            .map_err(|e: toml::de::Error| OpError::new(format!("parameters: {e}")))
+    }
+
+    /// Deserialises one parameter into a typed value.
+    pub fn parse_one<T: serde::de::DeserializeOwned>(&self, name: &str) -> Result<T, OpError> {
+        let v = self.values.get(name).cloned().ok_or_else(|| OpError::new(format!("parameter `{name}` is missing")))?;
+        v.try_into().map_err(|e: toml::de::Error| OpError::new(format!("parameter `{name}`: {e}")))
+    }
+}
+
+/// An op failed. The message should name the file, column or parameter at fault.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct OpError {
+    /// What went wrong.
+    pub message: String,
+}
+
+impl OpError {
+    /// An error with a message.
+    pub fn new(message: impl Into<String>) -> OpError {
+        OpError { message: message.into() }
+    }
+}
+
+impl fmt::Display for OpError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.message)
+    }
+}
+
+impl std::error::Error for OpError {}
+
+impl From<ArrowError> for OpError {
+    fn from(e: ArrowError) -> Self {
+        OpError::new(format!("arrow: {e}"))
+    }
+}
+
+/// Input tables of one run, by port name.
+#[derive(Debug, Clone, Default)]
+pub struct Inputs {
+    tables: BTreeMap<String, Arc<RecordBatch>>,
+}
+
+impl Inputs {
+    /// Wraps a map of tables.
+    pub fn new(tables: BTreeMap<String, Arc<RecordBatch>>) -> Inputs {
+        Inputs { tables }
+    }
+
+    /// A connected input; an error naming the port if it is not connected.
+    pub fn get(&self, port: &str) -> Result<&RecordBatch, OpError> {
+        self.tables
+            .get(port)
+            .map(|b| b.as_ref())
+            .ok_or_else(|| OpError::new(format!("input port `{port}` is not connected")))
+    }
+
+    /// An optional input.
+    pub fn opt(&self, port: &str) -> Option<&RecordBatch> {
+        self.tables.get(port).map(|b| b.as_ref())
+    }
+
+    /// All connected inputs.
+    pub fn iter(&self) -> impl Iterator<Item = (&String, &Arc<RecordBatch>)> {
+        self.tables.iter()
+    }
+}
+
+/// Output tables of one run, by port name.
+pub type Outputs = BTreeMap<String, RecordBatch>;
+
+/// What an op gets besides its inputs.
+pub struct RunCtx<'a> {
+    /// The node id in the graph (for messages).
+    pub node: &'a str,
+    /// The validated parameters.
+    pub params: &'a Params,
+    /// How many threads this run may use. The engine already runs the op inside a
+    /// rayon pool of this size; pass it on to kernels that take explicit parallelism
+    /// (e.g. faer's `Par`).
+    pub threads: usize,
+    /// The subject this run covers, for per-subject ops.
+    pub partition: Option<&'a str>,
+    /// Where to report progress in [0, 1].
+    pub progress: &'a (dyn Fn(f64) + Sync),
+}
+
+impl RunCtx<'_> {
+    /// Reports progress in [0, 1].
+    pub fn progress(&self, fraction: f64) {
+        (self.progress)(fraction.clamp(0.0, 1.0));
+    }
+}
+
+/// A stage: declares its interface once and computes outputs from inputs.
+///
+/// Adding an op is one file implementing this trait plus one line in the registry.
+pub trait Op: Send + Sync + 'static {
+    /// The op name used in graph files, e.g. `fringe.decode`.
+    fn name(&self) -> &'static str;
+    /// A paragraph saying what it does (shown by `faceflow ops NAME` and in docs/).
+    fn doc(&self) -> &'static str;
+    /// Implementation version: bump it whenever the op's output for the same inputs
+    /// and parameters changes, so cached entries are not reused.
+    fn version(&self) -> u32;
+    /// Declared parameters.
+    fn params(&self) -> Vec<ParamDecl> {
+        Vec::new()
+    }
+    /// Declared input ports.
+    fn inputs(&self) -> Vec<PortDecl> {
+        Vec::new()
+    }
+    /// Declared output ports.
+    fn outputs(&self) -> Vec<PortDecl>;
+    /// Ports for given parameters. Ops whose ports are declared in the graph file
+    /// (such as `exec`) override this; the default is the static declaration.
+    fn ports(&self, params: &Params) -> Result<(Vec<PortDecl>, Vec<PortDecl>), String> {
+        let _ = params;
+        Ok((self.inputs(), self.outputs()))
+    }
+    /// Whether the op runs once per subject.
+    fn partition(&self) -> Partition {
+        Partition::Whole
+    }
+    /// Checks beyond the declared types (relations between parameters, say);
+    /// each problem as (parameter name, message).
+    fn check(&self, params: &Params) -> Vec<(String, String)> {
+        let _ = params;
+        Vec::new()
+    }
+    /// Computes the outputs. Must be a pure function of the parameters, the inputs
+    /// and the content of the files named by input path parameters.
+    fn run(&self, ctx: &RunCtx<'_>, inputs: &Inputs) -> Result<Outputs, OpError>;
+}

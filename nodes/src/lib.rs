@@ -1,0 +1,66 @@
+//! faceflow's ops. Each stage is one module: `kernel` files hold pure numerical code
+//! (slices, nalgebra, faer; no Arrow, no engine types), `op` files adapt Arrow tables to
+//! kernels and back.
+//!
+//! **Architecture invariant:** nodes know nothing about TOML files, the cache or the
+//! scheduler; they see validated parameters and input tables only.
+
+use std::sync::Arc;
+
+use faceflow_engine::{Op, Registry};
+
+pub mod exec;
+pub mod kinds;
+pub mod table;
+
+/// Every op, in alphabetical order of name. Adding an op is one file plus one line here.
+pub fn all() -> Vec<Arc<dyn Op>> {
+    vec![
+        Arc::new(exec::Exec),
+        Arc::new(exec::ExecPerSubject),
+        Arc::new(table::load::LoadTable),
+        Arc::new(table::util::Concat),
+        Arc::new(table::util::Scale),
+        Arc::new(table::util::Synthetic),
+    ]
+}
+
+/// The registry of every op and port kind.
+pub fn registry() -> Registry {
+    let mut r = Registry::new();
+    for k in kinds::all() {
+        r.add_kind(k);
+    }
+    for op in all() {
+        r.add(op);
+    }
+    r
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn ops_are_listed_alphabetically_and_once() {
+        let names: Vec<&str> = super::all().iter().map(|o| o.name()).collect();
+        let mut sorted = names.clone();
+        sorted.sort();
+        sorted.dedup();
+        assert_eq!(names, sorted);
+    }
+
+    #[test]
+    fn defaults_type_check() {
+        for op in super::all() {
+            for p in op.params() {
+                if let Some(d) = &p.default {
+                    assert!(
+                        faceflow_engine::graph::check_value(&p.ty, d).is_ok(),
+                        "default of {}.{} does not match its type",
+                        op.name(),
+                        p.name
+                    );
+                }
+            }
+        }
+    }
+}
