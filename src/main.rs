@@ -319,7 +319,10 @@ fn dispatch(cmd: Cmd, reg: &Registry) -> Result<ExitCode> {
                     return Ok(ExitCode::from(1));
                 }
             };
-            print_table(&batch, rows)?;
+            match print_table(&batch, rows) {
+                Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => {}
+                r => r?,
+            }
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Cache { cmd } => cache_cmd(cmd),
@@ -397,20 +400,26 @@ fn run_graph(graph: &Graph, reg: &Registry, x: &ExecArgs, loud: bool) -> Result<
     Ok(report)
 }
 
-fn print_table(batch: &arrow_array::RecordBatch, rows: usize) -> Result<()> {
+fn print_table(batch: &arrow_array::RecordBatch, rows: usize) -> std::io::Result<()> {
     use arrow_cast::display::{ArrayFormatter, FormatOptions};
-    println!("schema:");
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "schema:")?;
     for f in batch.schema().fields() {
-        println!("  {}: {}{}", f.name(), f.data_type(), if f.is_nullable() { " (nullable)" } else { "" });
+        writeln!(out, "  {}: {}{}", f.name(), f.data_type(), if f.is_nullable() { " (nullable)" } else { "" })?;
     }
     for (k, v) in batch.schema().metadata() {
         let short: String = v.chars().take(80).collect();
-        println!("  metadata {k} = {short}{}", if v.len() > 80 { "..." } else { "" });
+        writeln!(out, "  metadata {k} = {short}{}", if v.len() > 80 { "..." } else { "" })?;
     }
-    println!("rows: {}", batch.num_rows());
+    writeln!(out, "rows: {}", batch.num_rows())?;
     let opts = FormatOptions::default();
-    let fmts: Vec<ArrayFormatter> =
-        batch.columns().iter().map(|c| ArrayFormatter::try_new(c.as_ref(), &opts)).collect::<Result<_, _>>()?;
+    let fmts: Vec<ArrayFormatter> = batch
+        .columns()
+        .iter()
+        .map(|c| ArrayFormatter::try_new(c.as_ref(), &opts))
+        .collect::<Result<_, _>>()
+        .map_err(std::io::Error::other)?;
     let names: Vec<String> = batch.schema().fields().iter().map(|f| f.name().clone()).collect();
     let n = rows.min(batch.num_rows());
     let cells: Vec<Vec<String>> = (0..n)
@@ -432,10 +441,10 @@ fn print_table(batch: &arrow_array::RecordBatch, rows: usize) -> Result<()> {
         .collect();
     let line =
         |vals: &[String]| vals.iter().zip(&widths).map(|(v, w)| format!("{v:<w$}")).collect::<Vec<_>>().join(" | ");
-    println!("{}", line(&names));
-    println!("{}", widths.iter().map(|w| "-".repeat(*w)).collect::<Vec<_>>().join("-+-"));
+    writeln!(out, "{}", line(&names))?;
+    writeln!(out, "{}", widths.iter().map(|w| "-".repeat(*w)).collect::<Vec<_>>().join("-+-"))?;
     for r in &cells {
-        println!("{}", line(r));
+        writeln!(out, "{}", line(r))?;
     }
     Ok(())
 }

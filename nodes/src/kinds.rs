@@ -77,5 +77,69 @@ pub fn all() -> Vec<PortKind> {
             columns: vec![subject(), frame()],
             extra: ExtraColumns::Numbered { prefix: "x", ty: Float64 },
         },
+        PortKind {
+            name: "regions",
+            doc: "Region of every node of the generic model, at each level: hard id and soft weights.",
+            columns: vec![
+                col("level", Utf8, "`coarse` or `fine`"),
+                col("vertex", UInt32, "node index in that level"),
+                col("region", Utf8, "region with the largest weight"),
+                ColumnSpec { name: "weights", ty: ColType::FloatList, doc: "soft weight of each region (sums to 1), in the order of faceflow's 14 regions" },
+            ],
+            extra: ExtraColumns::Allowed,
+        },
+        PortKind {
+            name: "feature_points",
+            doc: "Named feature points of the generic model (about 30 in the paper; 38 here).",
+            columns: vec![
+                col("name", Utf8, "short name, e.g. nose_tip"),
+                col("vertex", UInt32, "node index (the same at coarse and fine level)"),
+            ],
+            extra: ExtraColumns::Allowed,
+        },
+        PortKind {
+            name: "stencils",
+            doc: "A sparse linear map from coarse to fine nodes: fine node = sum of weights x parent nodes.",
+            columns: vec![
+                col("vertex", UInt32, "fine node"),
+                ColumnSpec { name: "parents", ty: ColType::Any, doc: "coarse nodes (List<UInt32>)" },
+                ColumnSpec { name: "weights", ty: ColType::FloatList, doc: "their weights (sum to 1)" },
+            ],
+            extra: ExtraColumns::Allowed,
+        },
+        PortKind {
+            name: "shape_weights",
+            doc: "Ground-truth expression weights: one row per ARKit shape per frame.",
+            columns: vec![subject(), frame(), col("shape", Utf8, "ARKit shape name"), col("weight", Float64, "blend weight")],
+            extra: ExtraColumns::Allowed,
+        },
+        PortKind {
+            name: "pose",
+            doc: "Ground-truth head pose per frame: small motion (rotation vector, translation in the ICT frame) and the full object-to-camera transform.",
+            columns: vec![
+                subject(),
+                frame(),
+                col("t", Float64, "time, s"),
+                col("rx", Float64, "rotation vector x, rad"),
+                col("ry", Float64, "rotation vector y, rad"),
+                col("rz", Float64, "rotation vector z, rad"),
+                col("tx", Float64, "translation x, mm"),
+                col("ty", Float64, "translation y, mm"),
+                col("tz", Float64, "translation z, mm"),
+            ],
+            extra: ExtraColumns::Allowed,
+        },
+        PortKind {
+            name: "identity",
+            doc: "Identity weights of each synthetic subject (one row per ICT identity mode).",
+            columns: vec![subject(), col("mode", UInt32, "identity mode"), col("weight", Float64, "weight, in standard deviations")],
+            extra: ExtraColumns::Allowed,
+        },
+        PortKind {
+            name: "correspondence",
+            doc: "ICT-FaceKit vertex of each named feature point of the generic model.",
+            columns: vec![col("name", Utf8, "feature point"), col("vertex", UInt32, "ICT vertex")],
+            extra: ExtraColumns::Allowed,
+        },
     ]
 }

@@ -10,7 +10,10 @@ use std::sync::Arc;
 use faceflow_engine::{Op, Registry};
 
 pub mod exec;
+pub mod face;
+pub mod io;
 pub mod kinds;
+pub mod synth;
 pub mod table;
 
 /// Every op, in alphabetical order of name. Adding an op is one file plus one line here.
@@ -18,7 +21,9 @@ pub fn all() -> Vec<Arc<dyn Op>> {
     vec![
         Arc::new(exec::Exec),
         Arc::new(exec::ExecPerSubject),
+        Arc::new(face::op::FaceModelOp),
         Arc::new(table::load::LoadTable),
+        Arc::new(synth::op::SynthTruth),
         Arc::new(table::util::Concat),
         Arc::new(table::util::Scale),
         Arc::new(table::util::Synthetic),
