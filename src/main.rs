@@ -271,7 +271,18 @@ fn dispatch(cmd: Cmd, reg: &Registry) -> Result<ExitCode> {
                 }
             } else {
                 for op in reg.ops() {
-                    let first = op.doc().split(". ").next().unwrap_or("");
+                    // The first sentence: up to a full stop followed by a capital letter.
+                    let doc = op.doc();
+                    let end = doc
+                        .char_indices()
+                        .find(|&(i, c)| {
+                            c == '.'
+                                && doc[i + 1..].starts_with(' ')
+                                && doc[i + 2..].starts_with(|c: char| c.is_uppercase())
+                        })
+                        .map(|(i, _)| i)
+                        .unwrap_or(doc.len());
+                    let first = &doc[..end];
                     println!("{:<18} {}", op.name(), first.trim_end_matches('.'));
                 }
             }

@@ -164,6 +164,8 @@ pub struct PortState {
 enum Source {
     Whole(Manifest),
     Parts(Vec<(String, Manifest)>),
+    /// Outputs of a sink, never stored.
+    Memory,
 }
 
 impl PortState {
@@ -172,6 +174,12 @@ impl PortState {
             return Ok(Arc::clone(b));
         }
         let batch = match &self.source {
+            Source::Memory => {
+                return Err(CacheError::Corrupt {
+                    key: self.whole_key.clone(),
+                    reason: "sink output not in memory".into(),
+                })
+            }
             Source::Whole(m) => cache.load(m, &self.port)?,
             Source::Parts(parts) => {
                 let mut batches = Vec::with_capacity(parts.len());
@@ -301,6 +309,7 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
                             }
                         }
                     }
+                    Ok(plan) if node.op.sink() => to_launch.push((i, plan)),
                     Ok(plan) => {
                         let hits: Vec<Lookup> = plan.units.iter().map(|u| opts.cache.lookup(&u.key)).collect();
                         if hits.iter().all(|h| matches!(h, Lookup::Hit(_))) {
@@ -643,6 +652,9 @@ fn compute_node(
         .map_err(|e| format!("cannot start threads: {e}"))?;
     let todo = plan.units.len();
     progress.started(&node.id, todo);
+    if node.op.sink() {
+        return run_sink(node, registry, plan, inputs, cache, threads, progress, emit, &pool, t0);
+    }
     let mut manifests = Vec::with_capacity(todo);
     let mut computed_ms = 0;
     for (ui, unit) in plan.units.iter().enumerate() {
@@ -779,4 +791,63 @@ fn check_outputs<'a>(
         }
     }
     Ok(rows)
+}
+
+/// Runs a sink: whole inputs, no cache, outputs kept in memory.
+#[allow(clippy::too_many_arguments)]
+fn run_sink(
+    node: &Node,
+    registry: &Registry,
+    plan: &Plan,
+    inputs: &BTreeMap<String, Arc<PortState>>,
+    cache: &Cache,
+    threads: usize,
+    progress: &dyn Progress,
+    emit: &(dyn Fn(Event) + Sync),
+    pool: &rayon::ThreadPool,
+    t0: Instant,
+) -> Result<NodeDone, String> {
+    let mut tables = BTreeMap::new();
+    for (port, st) in inputs {
+        tables.insert(port.clone(), st.load(cache).map_err(|e| format!("input `{port}`: {e}"))?);
+    }
+    let inputs_v = Inputs::new(tables);
+    let node_id = node.id.clone();
+    let frac = move |f: f64| progress.progress(&node_id, f);
+    let ctx = RunCtx { node: &node.id, params: &node.params, threads, partition: None, progress: &frac };
+    let outputs = pool
+        .install(|| std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| node.op.run(&ctx, &inputs_v))))
+        .unwrap_or_else(|_| Err(OpError::new(format!("internal error (a bug in op `{}`)", node.op.name()))))
+        .map_err(|e| format!("node `{}` (op `{}`) failed: {}", node.id, node.op.name(), e.message))?;
+    check_outputs(node, registry, &node.id, &outputs)?;
+    let ms = t0.elapsed().as_millis() as u64;
+    emit(Event {
+        node: node.id.clone(),
+        partition: None,
+        outcome: Outcome::Computed,
+        reason: Some("writes files (sinks always run)".into()),
+        wall_ms: ms,
+    });
+    let key = plan.units.first().map(|u| u.key.clone()).unwrap_or_default();
+    let ports: Vec<Arc<PortState>> = node
+        .output_decls
+        .iter()
+        .map(|d| {
+            let st = PortState {
+                port: d.name.clone(),
+                source: Source::Memory,
+                whole_key: key.clone(),
+                digests: None,
+                loaded: OnceLock::new(),
+            };
+            if let Some(b) = outputs.get(&d.name) {
+                let _ = st.loaded.set(Arc::new(b.clone()));
+            }
+            Arc::new(st)
+        })
+        .collect();
+    let mut record =
+        NodeRecord::finished(node, &plan_keys(plan), &plan.params_hash, &plan.input_keys, &ports, &[], ms, ms);
+    record.rows = outputs.values().map(|b| b.num_rows() as u64).sum();
+    Ok(NodeDone { ports, record })
 }

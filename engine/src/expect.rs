@@ -239,15 +239,15 @@ pub fn evaluate(e: &Expect, t: &RecordBatch) -> Verdict {
     let mut bounds = Vec::new();
     if let Some(m) = e.max {
         ok &= value <= m;
-        bounds.push(format!("<= {m}"));
+        bounds.push(format!("<= {}", fmt(m)));
     }
     if let Some(m) = e.min {
         ok &= value >= m;
-        bounds.push(format!(">= {m}"));
+        bounds.push(format!(">= {}", fmt(m)));
     }
     if let Some((a, tol)) = e.approx {
         ok &= (value - a).abs() <= tol;
-        bounds.push(format!("≈ {a} ± {tol:e}"));
+        bounds.push(format!("≈ {} ± {}", fmt(a), fmt(tol)));
     }
     Verdict {
         ok,
@@ -262,10 +262,14 @@ pub fn evaluate(e: &Expect, t: &RecordBatch) -> Verdict {
 }
 
 fn fmt(v: f64) -> String {
-    // Shortest representation that reads back exactly, trimmed to 7 significant digits.
+    // Plain notation for ordinary magnitudes (7 significant digits at most), scientific
+    // for very small or very large ones.
+    if v != 0.0 && (v.abs() < 1e-3 || v.abs() >= 1e9) {
+        return format!("{v:.4e}");
+    }
     let short = format!("{v:.7}").trim_end_matches('0').trim_end_matches('.').to_string();
     let exact = format!("{v}");
-    if exact.len() <= short.len() || v.abs() < 1e-4 {
+    if exact.len() <= short.len() {
         exact
     } else {
         short

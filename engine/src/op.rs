@@ -493,6 +493,13 @@ pub trait Op: Send + Sync + 'static {
     fn partition(&self) -> Partition {
         Partition::Whole
     }
+    /// Whether the op writes files outside the cache (a *sink*, e.g. `save.capture`,
+    /// `export.mesh`). Sinks are never cached: they run on every run whose inputs are
+    /// available, so deleted output files come back. Their output tables (a listing of
+    /// what they wrote) live only in memory for the run.
+    fn sink(&self) -> bool {
+        false
+    }
     /// Checks beyond the declared types (relations between parameters, say);
     /// each problem as (parameter name, message).
     fn check(&self, params: &Params) -> Vec<(String, String)> {

@@ -9,20 +9,37 @@ use std::sync::Arc;
 
 use faceflow_engine::{Op, Registry};
 
+pub mod capture;
+pub mod evaldepth;
 pub mod exec;
 pub mod face;
+pub mod fringe;
 pub mod io;
 pub mod kinds;
+pub mod learn;
+pub mod register;
+pub mod render;
+pub mod rig;
 pub mod synth;
 pub mod table;
 
 /// Every op, in alphabetical order of name. Adding an op is one file plus one line here.
 pub fn all() -> Vec<Arc<dyn Op>> {
     vec![
+        Arc::new(learn::op::EmbedLle),
+        Arc::new(evaldepth::op::EvalDepth),
         Arc::new(exec::Exec),
         Arc::new(exec::ExecPerSubject),
         Arc::new(face::op::FaceModelOp),
+        Arc::new(learn::op::FitGrbf),
+        Arc::new(fringe::op::FringeDecode),
+        Arc::new(capture::op::LoadCapture),
         Arc::new(table::load::LoadTable),
+        Arc::new(learn::op::ManifoldUnify),
+        Arc::new(learn::op::Normalize),
+        Arc::new(capture::op::SaveCapture),
+        Arc::new(learn::op::StyleSvd),
+        Arc::new(synth::capture_op::SynthCapture),
         Arc::new(synth::op::SynthTruth),
         Arc::new(table::util::Concat),
         Arc::new(table::util::Scale),

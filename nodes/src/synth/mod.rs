@@ -2,5 +2,6 @@
 //! head motion and ground-truth mesh sequences (`synth.truth`, and `synth.capture`'s
 //! geometry).
 
+pub mod capture_op;
 pub mod kernel;
 pub mod op;

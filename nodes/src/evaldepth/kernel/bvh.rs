@@ -1,0 +1,223 @@
+//! Bounding-volume hierarchy over triangles for exact closest-point queries.
+
+use super::EvalError;
+
+type V3 = [f64; 3];
+
+#[inline]
+fn sub(a: V3, b: V3) -> V3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+#[inline]
+fn dot(a: V3, b: V3) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+#[inline]
+fn add_scaled(a: V3, b: V3, s: f64) -> V3 {
+    [a[0] + b[0] * s, a[1] + b[1] * s, a[2] + b[2] * s]
+}
+
+/// Closest point to `p` on triangle (a, b, c), by the Voronoi-region case analysis
+/// (Ericson, Real-Time Collision Detection, 5.1.5). Degenerate triangles fall into an
+/// edge or vertex region, so the answer is always finite for finite input.
+pub fn closest_point_on_triangle(p: V3, a: V3, b: V3, c: V3) -> V3 {
+    let ab = sub(b, a);
+    let ac = sub(c, a);
+    let ap = sub(p, a);
+    let d1 = dot(ab, ap);
+    let d2 = dot(ac, ap);
+    if d1 <= 0.0 && d2 <= 0.0 {
+        return a;
+    }
+    let bp = sub(p, b);
+    let d3 = dot(ab, bp);
+    let d4 = dot(ac, bp);
+    if d3 >= 0.0 && d4 <= d3 {
+        return b;
+    }
+    let vc = d1 * d4 - d3 * d2;
+    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
+        let den = d1 - d3;
+        let v = if den > 0.0 { d1 / den } else { 0.0 };
+        return add_scaled(a, ab, v);
+    }
+    let cp = sub(p, c);
+    let d5 = dot(ab, cp);
+    let d6 = dot(ac, cp);
+    if d6 >= 0.0 && d5 <= d6 {
+        return c;
+    }
+    let vb = d5 * d2 - d1 * d6;
+    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
+        let den = d2 - d6;
+        let w = if den > 0.0 { d2 / den } else { 0.0 };
+        return add_scaled(a, ac, w);
+    }
+    let va = d3 * d6 - d5 * d4;
+    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
+        let den = (d4 - d3) + (d5 - d6);
+        let w = if den > 0.0 { (d4 - d3) / den } else { 0.0 };
+        return add_scaled(b, sub(c, b), w);
+    }
+    let den = va + vb + vc;
+    if den.abs() < 1e-300 {
+        return a;
+    }
+    let v = vb / den;
+    let w = vc / den;
+    add_scaled(add_scaled(a, ab, v), ac, w)
+}
+
+#[derive(Clone, Debug)]
+struct Node {
+    lo: V3,
+    hi: V3,
+    /// Leaf: first triangle and count (count > 0). Inner: left child index in `start`,
+    /// right child is `start + 1`, count = 0.
+    start: u32,
+    count: u32,
+}
+
+/// BVH over a triangle mesh, built by median splits along the longest axis of the
+/// triangle centroids, leaves of at most 4 triangles.
+#[derive(Clone, Debug)]
+pub struct MeshBvh {
+    tris: Vec<[V3; 3]>,
+    nodes: Vec<Node>,
+}
+
+const LEAF: usize = 4;
+
+fn bounds(tris: &[[V3; 3]]) -> (V3, V3) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for t in tris {
+        for v in t {
+            for k in 0..3 {
+                lo[k] = lo[k].min(v[k]);
+                hi[k] = hi[k].max(v[k]);
+            }
+        }
+    }
+    (lo, hi)
+}
+
+fn centroid(t: &[V3; 3], k: usize) -> f64 {
+    t[0][k] + t[1][k] + t[2][k]
+}
+
+impl MeshBvh {
+    /// Builds the hierarchy. Errors on an empty mesh, out-of-range indices or
+    /// non-finite vertices.
+    pub fn new(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> Result<Self, EvalError> {
+        if faces.is_empty() {
+            return Err(EvalError::BadMesh("no triangles".into()));
+        }
+        if let Some(i) = vertices.iter().position(|v| !v.iter().all(|c| c.is_finite())) {
+            return Err(EvalError::BadMesh(format!("vertex {i} is not finite")));
+        }
+        let mut tris = Vec::with_capacity(faces.len());
+        for (fi, f) in faces.iter().enumerate() {
+            let mut t = [[0.0; 3]; 3];
+            for (k, &vi) in f.iter().enumerate() {
+                t[k] = *vertices.get(vi as usize).ok_or_else(|| {
+                    EvalError::BadMesh(format!("face {fi} refers to vertex {vi}, mesh has {}", vertices.len()))
+                })?;
+            }
+            tris.push(t);
+        }
+        let mut nodes = Vec::with_capacity(2 * tris.len() / LEAF + 1);
+        nodes.push(Node { lo: [0.0; 3], hi: [0.0; 3], start: 0, count: 0 });
+        // Explicit stack of (node index, start, end).
+        let mut stack = vec![(0usize, 0usize, tris.len())];
+        while let Some((ni, s, e)) = stack.pop() {
+            let (lo, hi) = bounds(&tris[s..e]);
+            nodes[ni].lo = lo;
+            nodes[ni].hi = hi;
+            if e - s <= LEAF {
+                nodes[ni].start = s as u32;
+                nodes[ni].count = (e - s) as u32;
+                continue;
+            }
+            let mut clo = [f64::INFINITY; 3];
+            let mut chi = [f64::NEG_INFINITY; 3];
+            for t in &tris[s..e] {
+                for k in 0..3 {
+                    let c = centroid(t, k);
+                    clo[k] = clo[k].min(c);
+                    chi[k] = chi[k].max(c);
+                }
+            }
+            let axis = (0..3).max_by(|&a, &b| (chi[a] - clo[a]).total_cmp(&(chi[b] - clo[b]))).unwrap_or(0);
+            let mid = s + (e - s) / 2;
+            tris[s..e].select_nth_unstable_by(mid - s, |a, b| centroid(a, axis).total_cmp(&centroid(b, axis)));
+            let left = nodes.len();
+            for _ in 0..2 {
+                nodes.push(Node { lo: [0.0; 3], hi: [0.0; 3], start: 0, count: 0 });
+            }
+            nodes[ni].start = left as u32;
+            nodes[ni].count = 0;
+            stack.push((left, s, mid));
+            stack.push((left + 1, mid, e));
+        }
+        Ok(MeshBvh { tris, nodes })
+    }
+
+    fn box_dist2(n: &Node, p: V3) -> f64 {
+        let mut d = 0.0;
+        for ((&x, &lo), &hi) in p.iter().zip(&n.lo).zip(&n.hi) {
+            let e = if x < lo {
+                lo - x
+            } else if x > hi {
+                x - hi
+            } else {
+                0.0
+            };
+            d += e * e;
+        }
+        d
+    }
+
+    /// Closest point on the mesh to `p` and its squared distance.
+    pub fn closest(&self, p: V3) -> (V3, f64) {
+        let mut best = f64::INFINITY;
+        let mut best_q = self.tris[0][0];
+        let mut stack: Vec<u32> = Vec::with_capacity(64);
+        stack.push(0);
+        while let Some(ni) = stack.pop() {
+            let n = &self.nodes[ni as usize];
+            if Self::box_dist2(n, p) >= best {
+                continue;
+            }
+            if n.count > 0 {
+                for t in &self.tris[n.start as usize..(n.start + n.count) as usize] {
+                    let q = closest_point_on_triangle(p, t[0], t[1], t[2]);
+                    let d = sub(p, q);
+                    let d2 = dot(d, d);
+                    if d2 < best {
+                        best = d2;
+                        best_q = q;
+                    }
+                }
+            } else {
+                let (l, r) = (n.start, n.start + 1);
+                let dl = Self::box_dist2(&self.nodes[l as usize], p);
+                let dr = Self::box_dist2(&self.nodes[r as usize], p);
+                // Push the farther child first so the nearer is searched first.
+                if dl < dr {
+                    stack.push(r);
+                    stack.push(l);
+                } else {
+                    stack.push(l);
+                    stack.push(r);
+                }
+            }
+        }
+        (best_q, best)
+    }
+
+    /// Distance from `p` to the mesh.
+    pub fn distance(&self, p: V3) -> f64 {
+        self.closest(p).1.sqrt()
+    }
+}

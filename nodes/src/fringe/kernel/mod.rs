@@ -1,0 +1,547 @@
+//! `fringe.decode`: phase-shifting decoding of structured-light images to 3-D points.
+//!
+//! Pipeline for one 3-D frame (P camera images, one per pattern of the calibration):
+//! 1. [`phase::wrapped_phase`] per fringe set: N-step wrapped phase, offset A,
+//!    modulation B and a validity mask;
+//! 2. absolute fringe order, either
+//!    - [`UnwrapMethod::Temporal`]: hierarchical over the sets, longest period first
+//!      ([`temporal`]); the coarsest set is absolute by itself when its period covers
+//!      the projector, otherwise it is unwrapped spatially and made absolute as below;
+//!    - [`UnwrapMethod::Spatial`]: one set, quality-guided unwrapping ([`spatial`]) and
+//!      the order of each group from the cross marker or the working-distance prior
+//!      ([`absolute`]); groups that neither reaches are dropped and counted;
+//! 3. triangulation of the camera ray with the projector column plane
+//!    ([`triangulate`]); points outside the projector, outside `depth_range` or
+//!    non-finite are filtered, so no NaN or infinity ever leaves.
+//!
+//! Windows: a 3-D frame starting at camera image `s` uses images `s .. s+P`; image
+//! `s+m` shows pattern `(s+m) mod P`. Block mode uses `s = f P`, sliding mode `s = f`
+//! (the paper's 120 Hz mode); [`Decoder::decode`] takes `s` and undoes the rotation.
+
+pub mod absolute;
+pub mod error;
+pub mod phase;
+pub mod spatial;
+pub mod synthetic;
+pub mod temporal;
+pub mod triangulate;
+
+#[cfg(test)]
+mod tests;
+
+use rayon::prelude::*;
+use std::f64::consts::TAU;
+
+pub use absolute::{MarkerHit, MarkerParams, MarkerSearch};
+pub use error::DecodeError;
+pub use phase::{MaskParams, PhaseMap, Sample};
+pub use spatial::{Groups, SpatialParams, NO_GROUP};
+pub use temporal::TemporalParams;
+pub use triangulate::{triangulate, Triangulator};
+
+use crate::rig::Rig;
+
+/// How the absolute phase is obtained.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum UnwrapMethod {
+    /// Multi-frequency, hierarchical over all sets.
+    Temporal,
+    /// Quality-guided spatial unwrapping of one set, absolute order from its marker or
+    /// the working-distance prior.
+    Spatial,
+}
+
+/// Which images form a 3-D frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WindowMode {
+    /// P consecutive images per frame (the paper's 40 Hz mode).
+    Block,
+    /// Each new image with the P-1 before it (the paper's 120 Hz mode).
+    Sliding,
+}
+
+/// What happens to spatial groups the marker does not reach.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Unresolved {
+    /// Drop their pixels (counted in [`DecodeStats::pixels_dropped`]).
+    Drop,
+    /// Give them the order from the working-distance prior (needs
+    /// `working_distance` in the calibration; dropped otherwise).
+    Prior,
+}
+
+/// Decoder configuration. Defaults are those of `DecodeConfig::default()`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DecodeConfig {
+    /// Default [`UnwrapMethod::Spatial`] (the paper's single 3-step set).
+    pub unwrap: UnwrapMethod,
+    pub mask: MaskParams,
+    pub spatial: SpatialParams,
+    pub temporal: TemporalParams,
+    pub marker: MarkerParams,
+    /// Groups without the marker. Default [`Unresolved::Drop`]: the prior is only
+    /// reliable within half a fringe period of depth (see [`absolute`]). Sets without a
+    /// marker always use the prior.
+    pub unresolved: Unresolved,
+    /// Set used by the spatial path; `None` (default) picks the set with a marker and,
+    /// among those (or if none has one), the shortest period.
+    pub spatial_set: Option<usize>,
+    /// Accepted camera depth z of points, mm. Default [50, 10000].
+    pub depth_range: [f64; 2],
+}
+
+impl Default for DecodeConfig {
+    fn default() -> Self {
+        DecodeConfig {
+            unwrap: UnwrapMethod::Spatial,
+            mask: MaskParams::default(),
+            spatial: SpatialParams::default(),
+            temporal: TemporalParams::default(),
+            marker: MarkerParams::default(),
+            unresolved: Unresolved::Drop,
+            spatial_set: None,
+            depth_range: [50.0, 10_000.0],
+        }
+    }
+}
+
+/// Decoded points of one 3-D frame, structure of arrays in raster order of the pixels.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Points {
+    pub u: Vec<u16>,
+    pub v: Vec<u16>,
+    /// Camera-frame coordinates, mm.
+    pub x: Vec<f32>,
+    pub y: Vec<f32>,
+    pub z: Vec<f32>,
+    /// Fringe modulation B of the triangulated set, fraction of full scale.
+    pub quality: Vec<f32>,
+}
+
+impl Points {
+    /// Number of points.
+    pub fn len(&self) -> usize {
+        self.u.len()
+    }
+    /// True when no point was decoded.
+    pub fn is_empty(&self) -> bool {
+        self.u.is_empty()
+    }
+    fn append(&mut self, o: &mut Points) {
+        self.u.append(&mut o.u);
+        self.v.append(&mut o.v);
+        self.x.append(&mut o.x);
+        self.y.append(&mut o.y);
+        self.z.append(&mut o.z);
+        self.quality.append(&mut o.quality);
+    }
+}
+
+/// What happened while decoding one frame.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct DecodeStats {
+    /// Pixels passing the mask (of all sets used).
+    pub valid_pixels: usize,
+    /// Spatial groups (after dropping those below `min_group_size`).
+    pub groups: usize,
+    /// Groups whose order came from the marker (0 or 1).
+    pub groups_marker: usize,
+    /// Groups whose order came from the working-distance prior.
+    pub groups_prior: usize,
+    /// Groups dropped because neither marker nor prior fixed their order.
+    pub groups_dropped: usize,
+    /// Valid pixels dropped: too small groups, unresolved groups, temporal
+    /// inconsistency.
+    pub pixels_dropped: usize,
+    /// Pixels whose triangulation failed or fell outside the projector or depth range.
+    pub pixels_rejected: usize,
+    /// The marker, when one was searched for and found.
+    pub marker: Option<MarkerHit>,
+}
+
+/// Result of one 3-D frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Decoded {
+    pub points: Points,
+    pub stats: DecodeStats,
+}
+
+/// First camera image of every 3-D frame of a capture of `n_images` images with `p`
+/// patterns per block. Block mode ignores a trailing partial block.
+pub fn window_starts(n_images: usize, p: usize, mode: WindowMode) -> Vec<usize> {
+    if p == 0 || n_images < p {
+        return Vec::new();
+    }
+    match mode {
+        WindowMode::Block => (0..n_images / p).map(|f| f * p).collect(),
+        WindowMode::Sliding => (0..=n_images - p).collect(),
+    }
+}
+
+/// A decoder prepared for one calibration and configuration (ray table, marker
+/// candidates), reusable for every frame.
+#[derive(Clone, Debug)]
+pub struct Decoder {
+    rig: Rig,
+    cfg: DecodeConfig,
+    tri: Triangulator,
+    /// First pattern index of each set.
+    set_start: Vec<usize>,
+    /// Marker search per set (None without marker or when it never enters the image).
+    search: Vec<Option<MarkerSearch>>,
+    /// Set indices by decreasing period.
+    by_period: Vec<usize>,
+    spatial_set: usize,
+}
+
+impl Decoder {
+    /// Validates the calibration against the configuration and precomputes tables.
+    pub fn new(rig: &Rig, cfg: &DecodeConfig) -> Result<Decoder, DecodeError> {
+        cfg.mask.validate()?;
+        if rig.fringes.is_empty() {
+            return Err(DecodeError::BadCalibration("no fringe set".into()));
+        }
+        if !(1..=16).contains(&rig.bit_depth) {
+            return Err(DecodeError::BadCalibration(format!("bit depth {} outside 1..=16", rig.bit_depth)));
+        }
+        for (i, s) in rig.fringes.iter().enumerate() {
+            if s.steps < 3 {
+                return Err(DecodeError::TooFewSteps { set: i, steps: s.steps as usize });
+            }
+            if !(s.period.is_finite() && s.period > 0.0) {
+                return Err(DecodeError::BadCalibration(format!(
+                    "fringe set {i} has period {}; it must be positive",
+                    s.period
+                )));
+            }
+        }
+        let [z0, z1] = cfg.depth_range;
+        if !(z0.is_finite() && z1.is_finite() && z0 >= 0.0 && z1 > z0) {
+            return Err(DecodeError::BadConfig("depth_range must be [near, far] with 0 <= near < far".into()));
+        }
+        if let Some(wd) = rig.working_distance {
+            if !(wd.is_finite() && wd > 0.0) {
+                return Err(DecodeError::BadCalibration("working_distance must be positive".into()));
+            }
+        }
+        if rig.camera.width > 65_536 || rig.camera.height > 65_536 {
+            return Err(DecodeError::BadCalibration(
+                "camera images wider or taller than 65536 pixels do not fit the UInt16 pixel columns of the points table".into(),
+            ));
+        }
+        let tri = Triangulator::new(rig)?;
+        let mut set_start = Vec::new();
+        let mut acc = 0;
+        for s in &rig.fringes {
+            set_start.push(acc);
+            acc += s.steps as usize;
+        }
+        let search = rig
+            .fringes
+            .iter()
+            .map(|s| {
+                s.marker.as_ref().and_then(|m| MarkerSearch::new(&rig.camera, &rig.projector, m, s.period, &cfg.marker))
+            })
+            .collect();
+        let mut by_period: Vec<usize> = (0..rig.fringes.len()).collect();
+        by_period.sort_by(|&a, &b| rig.fringes[b].period.total_cmp(&rig.fringes[a].period).then(a.cmp(&b)));
+        let spatial_set = match cfg.spatial_set {
+            Some(i) if i < rig.fringes.len() => i,
+            Some(i) => {
+                return Err(DecodeError::BadConfig(format!(
+                    "spatial_set {i} but the calibration has {} sets",
+                    rig.fringes.len()
+                )))
+            }
+            None => {
+                let with_marker: Vec<usize> =
+                    by_period.iter().copied().filter(|&i| rig.fringes[i].marker.is_some()).collect();
+                let pool = if with_marker.is_empty() { &by_period } else { &with_marker };
+                *pool.last().unwrap_or(&0)
+            }
+        };
+        let d = Decoder { rig: rig.clone(), cfg: cfg.clone(), tri, set_start, search, by_period, spatial_set };
+        // A path that can never give absolute phase is a configuration error.
+        let needs_reference = match cfg.unwrap {
+            UnwrapMethod::Spatial => Some(d.spatial_set),
+            UnwrapMethod::Temporal => {
+                let c = d.by_period[0];
+                if d.covers_projector(c) {
+                    None
+                } else {
+                    Some(c)
+                }
+            }
+        };
+        if let Some(s) = needs_reference {
+            if rig.fringes[s].marker.is_none() && rig.working_distance.is_none() {
+                return Err(DecodeError::BadConfig(format!(
+                    "fringe set {s} needs an absolute reference but has no marker and the calibration gives no working_distance{}",
+                    if cfg.unwrap == UnwrapMethod::Temporal {
+                        " (or add a set whose period covers the projector width)"
+                    } else {
+                        ""
+                    }
+                )));
+            }
+        }
+        Ok(d)
+    }
+
+    fn covers_projector(&self, set: usize) -> bool {
+        self.rig.fringes[set].period >= self.rig.projector.width as f64 - 1.0
+    }
+
+    /// The calibration this decoder was built for.
+    pub fn rig(&self) -> &Rig {
+        &self.rig
+    }
+
+    /// The ray table.
+    pub fn triangulator(&self) -> &Triangulator {
+        &self.tri
+    }
+
+    /// Patterns per block, P.
+    pub fn patterns(&self) -> usize {
+        self.rig.patterns_per_block()
+    }
+
+    /// N-step analysis of set `s` of a window starting at image `first_image`.
+    pub fn set_phase<T: Sample>(&self, images: &[&[T]], first_image: usize, s: usize) -> Result<PhaseMap, DecodeError> {
+        self.check(images)?;
+        self.phase_of(images, first_image, s)
+    }
+
+    fn check<T: Sample>(&self, images: &[&[T]]) -> Result<(), DecodeError> {
+        let p = self.patterns();
+        if images.len() != p {
+            return Err(DecodeError::ImageCount { expected: p, got: images.len() });
+        }
+        let npix = self.tri.width * self.tri.height;
+        for (index, im) in images.iter().enumerate() {
+            if im.len() != npix {
+                return Err(DecodeError::ImageSize { index, expected: npix, got: im.len() });
+            }
+        }
+        Ok(())
+    }
+
+    fn phase_of<T: Sample>(&self, images: &[&[T]], first_image: usize, s: usize) -> Result<PhaseMap, DecodeError> {
+        let p = self.patterns();
+        let rot = first_image % p;
+        let set = &self.rig.fringes[s];
+        // Pattern index q sits at window position (q - first_image) mod P.
+        let steps: Vec<&[T]> = (0..set.steps as usize).map(|k| images[(self.set_start[s] + k + p - rot) % p]).collect();
+        wrapped_phase_set(&steps, &self.tri, self.rig.full_scale() as f32, &self.cfg.mask)
+    }
+
+    /// Decodes one 3-D frame. `images` are the P camera images of the window in capture
+    /// order, `first_image` the capture index of the first of them (any integer for
+    /// sliding windows; a multiple of P for blocks).
+    ///
+    /// Errors only on a wrong image count or size; images that carry no usable fringe
+    /// (all dark, saturated, or inconsistent with the calibration) give an empty or
+    /// reduced point set, with the reasons counted in [`DecodeStats`].
+    pub fn decode<T: Sample>(&self, images: &[&[T]], first_image: usize) -> Result<Decoded, DecodeError> {
+        self.check(images)?;
+        let mut stats = DecodeStats::default();
+        let (w, h) = (self.tri.width, self.tri.height);
+        let n = w * h;
+        // (phase map of the triangulated set, absolute order, validity)
+        let (fine, order, valid) = match self.cfg.unwrap {
+            UnwrapMethod::Spatial => {
+                let s = self.spatial_set;
+                let m = self.phase_of(images, first_image, s)?;
+                stats.valid_pixels = m.mask.iter().filter(|&&b| b).count();
+                let (order, valid) = self.spatial_absolute(&m, s, &mut stats)?;
+                (m, order, valid)
+            }
+            UnwrapMethod::Temporal => {
+                let maps: Vec<PhaseMap> =
+                    self.by_period.iter().map(|&s| self.phase_of(images, first_image, s)).collect::<Result<_, _>>()?;
+                let mut mask: Vec<bool> = maps[0].mask.clone();
+                for m in &maps[1..] {
+                    for (a, &b) in mask.iter_mut().zip(&m.mask) {
+                        *a &= b;
+                    }
+                }
+                stats.valid_pixels = mask.iter().filter(|&&b| b).count();
+                let c = self.by_period[0];
+                let mut order = if self.covers_projector(c) {
+                    temporal::coarsest_order(
+                        &maps[0].phase,
+                        &mask,
+                        self.rig.fringes[c].period,
+                        self.rig.projector.width as f64,
+                    )
+                    .unwrap_or_else(|| vec![0; n])
+                } else {
+                    let mut m0 = maps[0].clone();
+                    m0.mask = mask.clone();
+                    let (o, v) = self.spatial_absolute(&m0, c, &mut stats)?;
+                    mask = v;
+                    o
+                };
+                for i in 1..maps.len() {
+                    let (sc, sf) = (self.by_period[i - 1], self.by_period[i]);
+                    order = temporal::refine_order(
+                        &maps[i - 1].phase,
+                        &order,
+                        self.rig.fringes[sc].period,
+                        &maps[i].phase,
+                        self.rig.fringes[sf].period,
+                        &mut mask,
+                        w,
+                        h,
+                        &self.cfg.temporal,
+                    )?;
+                }
+                let resolved = mask.iter().filter(|&&b| b).count();
+                stats.pixels_dropped = stats.valid_pixels - resolved;
+                let fine = maps.into_iter().last().expect("at least one set");
+                (fine, order, mask)
+            }
+        };
+        let set = if self.cfg.unwrap == UnwrapMethod::Spatial {
+            self.spatial_set
+        } else {
+            *self.by_period.last().expect("at least one set")
+        };
+        let points = self.triangulate_all(&fine, &order, &valid, self.rig.fringes[set].period, &mut stats);
+        Ok(Decoded { points, stats })
+    }
+
+    /// Spatial unwrapping of set `s` (using `m.mask`) plus absolute orders.
+    fn spatial_absolute(
+        &self,
+        m: &PhaseMap,
+        s: usize,
+        stats: &mut DecodeStats,
+    ) -> Result<(Vec<i32>, Vec<bool>), DecodeError> {
+        let (w, h) = (m.width, m.height);
+        let g = spatial::unwrap_spatial(&m.phase, &m.mask, w, h, &self.cfg.spatial)?;
+        stats.groups = g.sizes.len();
+        let mut offset: Vec<Option<i32>> = vec![None; g.sizes.len()];
+        let set = &self.rig.fringes[s];
+        if let Some(search) = &self.search[s] {
+            let gamma: Vec<f32> = (0..w * h)
+                .into_par_iter()
+                .with_min_len(4096)
+                .map(|i| {
+                    let a = m.offset[i];
+                    if a >= self.cfg.mask.min_offset && a > 0.0 {
+                        (m.modulation[i] / a).min(4.0)
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            if let Some(hit) = search.find(&gamma, &self.cfg.marker) {
+                if let Some((label, k)) = search.group_order(&hit, &m.phase, &g, &self.cfg.marker) {
+                    offset[label as usize] = Some(k);
+                    stats.groups_marker = 1;
+                }
+                stats.marker = Some(hit);
+            }
+        }
+        let use_prior = set.marker.is_none() || self.cfg.unresolved == Unresolved::Prior;
+        if let (true, Some(wd)) = (use_prior, self.rig.working_distance) {
+            for (label, o) in offset.iter_mut().enumerate() {
+                if o.is_none() {
+                    *o = absolute::prior_order(
+                        label as u32,
+                        &m.phase,
+                        &g,
+                        &self.tri,
+                        set.period,
+                        self.rig.projector.width as f64,
+                        wd,
+                    );
+                    if o.is_some() {
+                        stats.groups_prior += 1;
+                    }
+                }
+            }
+        }
+        stats.groups_dropped = offset.iter().filter(|o| o.is_none()).count();
+        let mut order = vec![0i32; w * h];
+        let mut valid = vec![false; w * h];
+        let mut kept = 0usize;
+        for p in 0..w * h {
+            let l = g.label[p];
+            if l == NO_GROUP {
+                continue;
+            }
+            if let Some(k) = offset[l as usize] {
+                order[p] = g.order[p] + k;
+                valid[p] = true;
+                kept += 1;
+            }
+        }
+        let before = m.mask.iter().filter(|&&b| b).count();
+        stats.pixels_dropped += before - kept;
+        Ok((order, valid))
+    }
+
+    fn triangulate_all(
+        &self,
+        m: &PhaseMap,
+        order: &[i32],
+        valid: &[bool],
+        period: f64,
+        stats: &mut DecodeStats,
+    ) -> Points {
+        let w = m.width;
+        let pw = self.rig.projector.width as f64;
+        let [z0, z1] = self.cfg.depth_range;
+        let scale = period / TAU;
+        let rows: Vec<(Points, usize)> = (0..m.height)
+            .into_par_iter()
+            .map(|j| {
+                let mut pts = Points::default();
+                let mut rejected = 0usize;
+                for i in 0..w {
+                    let p = j * w + i;
+                    if !valid[p] {
+                        continue;
+                    }
+                    let col = (m.phase[p] as f64 + TAU * order[p] as f64) * scale;
+                    let ok = if (-0.5..=pw - 0.5).contains(&col) { self.tri.point(p, col) } else { None };
+                    match ok {
+                        Some(x) if x[2] >= z0 && x[2] <= z1 => {
+                            let xf = [x[0] as f32, x[1] as f32, x[2] as f32];
+                            if xf.iter().all(|c| c.is_finite()) && m.modulation[p].is_finite() {
+                                pts.u.push(i as u16);
+                                pts.v.push(j as u16);
+                                pts.x.push(xf[0]);
+                                pts.y.push(xf[1]);
+                                pts.z.push(xf[2]);
+                                pts.quality.push(m.modulation[p]);
+                            } else {
+                                rejected += 1;
+                            }
+                        }
+                        _ => rejected += 1,
+                    }
+                }
+                (pts, rejected)
+            })
+            .collect();
+        let mut out = Points::default();
+        for (mut r, rej) in rows {
+            out.append(&mut r);
+            stats.pixels_rejected += rej;
+        }
+        out
+    }
+}
+
+fn wrapped_phase_set<T: Sample>(
+    steps: &[&[T]],
+    tri: &Triangulator,
+    full_scale: f32,
+    mask: &MaskParams,
+) -> Result<PhaseMap, DecodeError> {
+    phase::wrapped_phase(steps, tri.width, tri.height, full_scale, mask)
+}

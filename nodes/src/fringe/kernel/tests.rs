@@ -1,0 +1,279 @@
+//! End-to-end tests of the decoder on synthetic captures rendered here, through the rig,
+//! from analytic surfaces (so the tests do not depend on the renderer crate's images).
+
+use super::synthetic::{render, splitmix, truth, Scene, Surface};
+use super::*;
+use crate::rig::{FringeSet, Rig};
+
+fn refs(v: &[Vec<u16>]) -> Vec<&[u16]> {
+    v.iter().map(|x| x.as_slice()).collect()
+}
+
+fn sphere() -> Surface {
+    Surface::Sphere { c: [0.0, 0.0, 820.0], r: 140.0 }
+}
+
+/// Errors of decoded points against the analytic surface: (rms, max, count).
+fn errors(points: &Points, s: &Surface) -> (f64, f64, usize) {
+    let mut s2 = 0.0;
+    let mut mx: f64 = 0.0;
+    for i in 0..points.len() {
+        let e = s.distance([points.x[i] as f64, points.y[i] as f64, points.z[i] as f64]);
+        s2 += e * e;
+        mx = mx.max(e);
+    }
+    ((s2 / points.len().max(1) as f64).sqrt(), mx, points.len())
+}
+
+fn all_finite(p: &Points) -> bool {
+    p.x.iter().chain(&p.y).chain(&p.z).chain(&p.quality).all(|x| x.is_finite())
+}
+
+fn two_set_rig() -> Rig {
+    let mut rig = Rig::default_synthetic();
+    rig.fringes =
+        vec![FringeSet { period: 24.0, steps: 3, marker: None }, FringeSet { period: 1024.0, steps: 3, marker: None }];
+    rig
+}
+
+#[test]
+fn spatial_with_marker_noise_free_sphere_is_exact() {
+    let rig = Rig::default_synthetic();
+    let scene = Scene::new(sphere());
+    let t = truth(&rig, &scene);
+    let ims = render(&rig, &scene, &t, 0, 3);
+    let dec = Decoder::new(&rig, &DecodeConfig::default()).unwrap();
+    let out = dec.decode(&refs(&ims), 0).unwrap();
+    assert_eq!(out.stats.groups_marker, 1, "{:?}", out.stats);
+    let (rms, mx, n) = errors(&out.points, &sphere());
+    let lit = t.lit.iter().filter(|l| l.is_some()).count();
+    assert!(n as f64 > 0.9 * lit as f64, "{n} of {lit} lit pixels decoded");
+    // Only 12-bit quantisation remains: depth noise of a few micrometres.
+    assert!(rms < 0.01 && mx < 0.06, "rms {rms} max {mx}");
+    assert!(all_finite(&out.points));
+    // The marker lies where the projector's centre ray meets the sphere.
+    let m = out.stats.marker.clone().unwrap();
+    let x = rig.camera.project(super::absolute::tests_support::marker_point(&rig, &sphere())).unwrap();
+    assert!((x[0] - m.camera_uv[0]).abs() < 1.0 && (x[1] - m.camera_uv[1]).abs() < 1.0, "{x:?} vs {m:?}");
+}
+
+#[test]
+fn spatial_with_marker_noisy_sphere_meets_paper_accuracy() {
+    let rig = Rig::default_synthetic();
+    let scene = Scene::new(sphere()).noisy();
+    let t = truth(&rig, &scene);
+    let ims = render(&rig, &scene, &t, 0, 3);
+    let dec = Decoder::new(&rig, &DecodeConfig::default()).unwrap();
+    let out = dec.decode(&refs(&ims), 0).unwrap();
+    let (rms, mx, n) = errors(&out.points, &sphere());
+    assert!(n > 100_000, "{n} points, {:?}", out.stats);
+    assert!(rms <= 0.05, "rms {rms} mm");
+    assert!(mx < 1.0, "max error {mx} mm");
+}
+
+#[test]
+fn temporal_two_sets_noisy_sphere() {
+    let rig = two_set_rig();
+    let scene = Scene::new(sphere()).noisy();
+    let t = truth(&rig, &scene);
+    let ims = render(&rig, &scene, &t, 0, 6);
+    let cfg = DecodeConfig { unwrap: UnwrapMethod::Temporal, ..DecodeConfig::default() };
+    let dec = Decoder::new(&rig, &cfg).unwrap();
+    let out = dec.decode(&refs(&ims), 0).unwrap();
+    let (rms, mx, n) = errors(&out.points, &sphere());
+    let lit = t.lit.iter().filter(|l| l.is_some()).count();
+    assert!(n as f64 > 0.95 * lit as f64, "{n} of {lit}");
+    assert!(rms <= 0.05, "rms {rms}");
+    assert!(mx < 1.0, "max {mx}");
+}
+
+#[test]
+fn temporal_noise_free_orders_are_exact() {
+    let rig = two_set_rig();
+    let scene = Scene::new(sphere());
+    let t = truth(&rig, &scene);
+    let ims = render(&rig, &scene, &t, 0, 6);
+    let cfg = DecodeConfig { unwrap: UnwrapMethod::Temporal, ..DecodeConfig::default() };
+    let dec = Decoder::new(&rig, &cfg).unwrap();
+    let out = dec.decode(&refs(&ims), 0).unwrap();
+    // Every decoded point's column matches the truth column to far below a period.
+    for i in 0..out.points.len() {
+        let p = out.points.v[i] as usize * 512 + out.points.u[i] as usize;
+        let x = [out.points.x[i] as f64, out.points.y[i] as f64, out.points.z[i] as f64];
+        let col = rig.projector.project(x).unwrap()[0];
+        assert!((col - t.lit[p].unwrap()[0]).abs() < 0.05);
+    }
+    assert_eq!(out.stats.pixels_dropped, 0);
+}
+
+#[test]
+fn temporal_with_a_coarse_set_fixed_by_its_marker() {
+    // Coarse set of period 96 (11 periods across the projector) carries the marker; it
+    // is unwrapped spatially, made absolute by the cross, then refines the period-24 set.
+    let mut rig = Rig::default_synthetic();
+    let marker = rig.fringes[0].marker.clone();
+    rig.fringes =
+        vec![FringeSet { period: 24.0, steps: 3, marker: None }, FringeSet { period: 96.0, steps: 4, marker }];
+    let scene = Scene::new(sphere()).noisy();
+    let t = truth(&rig, &scene);
+    let ims = render(&rig, &scene, &t, 0, 7);
+    let cfg = DecodeConfig { unwrap: UnwrapMethod::Temporal, ..DecodeConfig::default() };
+    let out = Decoder::new(&rig, &cfg).unwrap().decode(&refs(&ims), 0).unwrap();
+    assert_eq!(out.stats.groups_marker, 1, "{:?}", out.stats);
+    let (rms, mx, n) = errors(&out.points, &sphere());
+    assert!(n > 100_000 && rms <= 0.05 && mx < 1.0, "n {n} rms {rms} max {mx}");
+}
+
+#[test]
+fn sliding_windows_match_block_on_a_static_scene() {
+    let rig = two_set_rig();
+    let scene = Scene::new(sphere());
+    let t = truth(&rig, &scene);
+    let ims = render(&rig, &scene, &t, 0, 9);
+    let cfg = DecodeConfig { unwrap: UnwrapMethod::Temporal, ..DecodeConfig::default() };
+    let dec = Decoder::new(&rig, &cfg).unwrap();
+    let block = dec.decode(&refs(&ims[0..6]), 0).unwrap();
+    assert_eq!(window_starts(9, 6, WindowMode::Sliding), vec![0, 1, 2, 3]);
+    assert_eq!(window_starts(13, 6, WindowMode::Block), vec![0, 6]);
+    for s in 1..4 {
+        let slide = dec.decode(&refs(&ims[s..s + 6]), s).unwrap();
+        assert_eq!(slide.points, block.points, "window starting at {s}");
+    }
+    // Without undoing the rotation the result would be wrong: check that it matters.
+    let wrong = dec.decode(&refs(&ims[1..7]), 0).unwrap();
+    assert_ne!(wrong.points, block.points);
+}
+
+#[test]
+fn working_distance_prior_on_plane_with_two_components() {
+    let mut rig = Rig::default_synthetic();
+    rig.fringes[0].marker = None;
+    let plane = Surface::Plane { n: [0.0, 0.1_f64.sin(), -0.1_f64.cos()], d: 703.0 * 0.1_f64.cos() };
+    let mut scene = Scene::new(plane).noisy();
+    scene.holes = |u, _| (250.0..262.0).contains(&u);
+    let t = truth(&rig, &scene);
+    let ims = render(&rig, &scene, &t, 0, 3);
+    let dec = Decoder::new(&rig, &DecodeConfig::default()).unwrap();
+    let out = dec.decode(&refs(&ims), 0).unwrap();
+    assert!(out.stats.groups >= 2, "{:?}", out.stats);
+    assert_eq!(out.stats.groups_prior, out.stats.groups);
+    let (rms, mx, n) = errors(&out.points, &plane);
+    assert!(n > 50_000 && rms < 0.05 && mx < 1.0, "n {n} rms {rms} max {mx}");
+}
+
+#[test]
+fn groups_out_of_marker_reach_are_dropped_or_prior_resolved() {
+    let rig = Rig::default_synthetic();
+    let plane = Surface::Plane { n: [0.0, 0.0, -1.0], d: 700.0 };
+    let mut scene = Scene::new(plane);
+    // A wall of holes at camera column 120 separates a left strip from the rest.
+    scene.holes = |u, _| (115.0..125.0).contains(&u);
+    let t = truth(&rig, &scene);
+    let ims = render(&rig, &scene, &t, 0, 3);
+    let dec = Decoder::new(&rig, &DecodeConfig::default()).unwrap();
+    let out = dec.decode(&refs(&ims), 0).unwrap();
+    assert_eq!(out.stats.groups, 2, "{:?}", out.stats);
+    assert_eq!((out.stats.groups_marker, out.stats.groups_dropped), (1, 1));
+    assert!(out.points.u.iter().all(|&u| u >= 125));
+    let cfg = DecodeConfig { unresolved: Unresolved::Prior, ..DecodeConfig::default() };
+    let out2 = Decoder::new(&rig, &cfg).unwrap().decode(&refs(&ims), 0).unwrap();
+    assert_eq!((out2.stats.groups_marker, out2.stats.groups_prior), (1, 1));
+    let (rms, mx, _) = errors(&out2.points, &plane);
+    assert!(rms < 0.01 && mx < 0.1);
+    assert!(out2.points.len() > out.points.len());
+}
+
+#[test]
+fn bad_and_empty_inputs() {
+    let rig = Rig::default_synthetic();
+    let dec = Decoder::new(&rig, &DecodeConfig::default()).unwrap();
+    let dark = vec![0u16; 512 * 512];
+    let out = dec.decode(&[&dark[..], &dark[..], &dark[..]], 0).unwrap();
+    assert!(out.points.is_empty());
+    assert!(matches!(dec.decode(&[&dark[..], &dark[..]], 0), Err(DecodeError::ImageCount { expected: 3, got: 2 })));
+    let small = [0u16; 100];
+    assert!(matches!(dec.decode(&[&dark[..], &small[..], &dark[..]], 0), Err(DecodeError::ImageSize { index: 1, .. })));
+    // Images that disagree with the calibration: random noise, and a sphere rendered
+    // with a different fringe period. Output must stay finite, in range and in front.
+    let noise: Vec<Vec<u16>> =
+        (0..3).map(|k| (0..512 * 512).map(|p| (splitmix(p as u64 * 3 + k) % 4096) as u16).collect()).collect();
+    let out = dec.decode(&refs(&noise), 0).unwrap();
+    assert!(all_finite(&out.points));
+    assert!(out.points.z.iter().all(|&z| z > 0.0));
+    let mut other = rig.clone();
+    other.fringes[0].period = 17.0;
+    let scene = Scene::new(sphere()).noisy();
+    let t = truth(&other, &scene);
+    let ims = render(&other, &scene, &t, 0, 3);
+    let out = dec.decode(&refs(&ims), 0).unwrap();
+    assert!(all_finite(&out.points));
+    // Saturated images: nothing valid.
+    let sat = vec![4095u16; 512 * 512];
+    assert!(dec.decode(&[&sat[..], &sat[..], &sat[..]], 0).unwrap().points.is_empty());
+    // No absolute reference at all is a configuration error.
+    let mut bare = rig.clone();
+    bare.fringes[0].marker = None;
+    bare.working_distance = None;
+    assert!(matches!(Decoder::new(&bare, &DecodeConfig::default()), Err(DecodeError::BadConfig(_))));
+}
+
+#[test]
+fn output_is_identical_for_one_and_two_threads() {
+    let rig = Rig::default_synthetic();
+    let scene = Scene::new(sphere()).noisy();
+    let t = truth(&rig, &scene);
+    let ims = render(&rig, &scene, &t, 0, 3);
+    let dec = Decoder::new(&rig, &DecodeConfig::default()).unwrap();
+    let run = |n: usize| {
+        rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap().install(|| dec.decode(&refs(&ims), 0).unwrap())
+    };
+    assert_eq!(run(1), run(2));
+}
+
+#[test]
+fn eval_depth_on_a_decoded_sphere() {
+    use crate::evaldepth::kernel::{evaluate_depth, EvalParams, Visibility};
+    let rig = Rig::default_synthetic();
+    let scene = Scene::new(sphere()).noisy();
+    let t = truth(&rig, &scene);
+    let ims = render(&rig, &scene, &t, 0, 3);
+    let out = Decoder::new(&rig, &DecodeConfig::default()).unwrap().decode(&refs(&ims), 0).unwrap();
+    // Front cap of the sphere as a fine UV mesh (0.25 degree steps, sagitta ~3e-4 mm).
+    let (c, r) = ([0.0, 0.0, 820.0], 140.0);
+    let (nu, nv) = (1440usize, 360usize);
+    let mut v = Vec::new();
+    for j in 0..=nv {
+        let th = std::f64::consts::PI * j as f64 / nv as f64;
+        for i in 0..nu {
+            let ph = std::f64::consts::TAU * i as f64 / nu as f64;
+            v.push([c[0] + r * th.sin() * ph.cos(), c[1] + r * th.sin() * ph.sin(), c[2] - r * th.cos()]);
+        }
+    }
+    let mut f = Vec::new();
+    for j in 0..nv / 2 {
+        for i in 0..nu {
+            let a = (j * nu + i) as u32;
+            let b = (j * nu + (i + 1) % nu) as u32;
+            f.push([a, b, b + nu as u32]);
+            f.push([a, b + nu as u32, a + nu as u32]);
+        }
+    }
+    let pts: Vec<[f64; 3]> = (0..out.points.len())
+        .map(|i| [out.points.x[i] as f64, out.points.y[i] as f64, out.points.z[i] as f64])
+        .collect();
+    let px: Vec<[u16; 2]> = out.points.u.iter().zip(&out.points.v).map(|(&u, &v)| [u, v]).collect();
+    let vis: Vec<bool> = t.lit.iter().map(|l| l.is_some()).collect();
+    let rep = evaluate_depth(
+        &pts,
+        &px,
+        &v,
+        &f,
+        Some(Visibility { width: 512, height: 512, mask: &vis }),
+        &EvalParams::default(),
+    )
+    .unwrap();
+    assert_eq!(rep.invalid, 0);
+    assert!(rep.rms <= 0.05 && rep.over_threshold == 0, "{rep:?}");
+    assert!(rep.completeness.unwrap() > 0.97, "{rep:?}");
+    assert_eq!(rep.outside_mask, Some(0));
+}

@@ -1,0 +1,208 @@
+//! Per-frame normalisation of a tracked mesh sequence (paper §5.2).
+//!
+//! Layout: a sequence is `frames x dims`, row-major, `dims = 3 x nodes`, each row
+//! `x0 y0 z0 x1 y1 z1 ...`. The base geometry is frame 0. For every frame `t` the
+//! centroid `c_t` (mean of all its nodes) is subtracted and the result divided by the
+//! base face size `s`, defined as the RMS distance of the base frame's nodes from the
+//! base centroid, `s = sqrt(mean_v |p_0v - c_0|^2)`. (The RMS radius is used rather than
+//! the bounding-box diagonal because it depends smoothly on every node and is not
+//! dominated by a few outliers at the mesh border.)
+//!
+//! Outputs: the normalised global positions `q_t = (p_t - c_t) / s` (for §5.1 morphing),
+//! the displacements `q_t - q_0` from the normalised base (for §5.2 transfer), the scale
+//! `s` and the centroids, so that `p_t = s q_t + c_t` undoes the operation.
+
+use super::error::{check_finite, degenerate, param, LearnError, Result};
+
+/// Result of [`normalize`]. All matrices are row-major `frames x dims`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Normalized {
+    /// Number of frames.
+    pub frames: usize,
+    /// Number of values per frame (`3 x nodes`).
+    pub dims: usize,
+    /// Normalised global positions `(p_t - c_t) / s`.
+    pub positions: Vec<f64>,
+    /// Displacements from the normalised base, `q_t - q_0` (row 0 is zero).
+    pub displacements: Vec<f64>,
+    /// Base face size `s` (RMS distance of the base nodes from their centroid), in the
+    /// input's length unit.
+    pub scale: f64,
+    /// Per-frame centroids, row-major `frames x 3`.
+    pub centroids: Vec<f64>,
+}
+
+/// Normalises a sequence (see the module documentation for the definitions).
+///
+/// Errors: wrong buffer length, `dims` not a positive multiple of 3, no frames,
+/// non-finite values, or a base frame whose nodes all coincide (zero face size).
+pub fn normalize(data: &[f64], frames: usize, dims: usize) -> Result<Normalized> {
+    if dims == 0 || !dims.is_multiple_of(3) {
+        return Err(param(format!("a frame must hold 3 x nodes values, got {dims} values per frame")));
+    }
+    if frames == 0 {
+        return Err(param("the sequence has no frames"));
+    }
+    if data.len() != frames * dims {
+        return Err(LearnError::Shape {
+            what: "sequence buffer (frames x dims)".into(),
+            expected: frames * dims,
+            got: data.len(),
+        });
+    }
+    check_finite("the sequence", data)?;
+    let nodes = dims / 3;
+    let mut centroids = vec![0.0; frames * 3];
+    for t in 0..frames {
+        let row = &data[t * dims..(t + 1) * dims];
+        let mut c = [0.0f64; 3];
+        for v in 0..nodes {
+            for a in 0..3 {
+                c[a] += row[3 * v + a];
+            }
+        }
+        for a in 0..3 {
+            centroids[3 * t + a] = c[a] / nodes as f64;
+        }
+    }
+    let base = &data[0..dims];
+    let mut ss = 0.0;
+    for v in 0..nodes {
+        for a in 0..3 {
+            let d = base[3 * v + a] - centroids[a];
+            ss += d * d;
+        }
+    }
+    let scale = (ss / nodes as f64).sqrt();
+    if !(scale > 0.0) || !scale.is_finite() {
+        return Err(degenerate("the base frame (frame 0) has zero size: all its nodes coincide"));
+    }
+    let inv = 1.0 / scale;
+    let mut positions = vec![0.0; frames * dims];
+    for t in 0..frames {
+        for v in 0..nodes {
+            for a in 0..3 {
+                let k = t * dims + 3 * v + a;
+                positions[k] = (data[k] - centroids[3 * t + a]) * inv;
+            }
+        }
+    }
+    let mut displacements = vec![0.0; frames * dims];
+    for t in 0..frames {
+        for j in 0..dims {
+            displacements[t * dims + j] = positions[t * dims + j] - positions[j];
+        }
+    }
+    Ok(Normalized { frames, dims, positions, displacements, scale, centroids })
+}
+
+/// Undoes [`normalize`] on normalised positions: `p_t = scale * q_t + c_t`.
+/// `centroids` is row-major `frames x 3` (one per row of `positions`).
+pub fn denormalize(positions: &[f64], frames: usize, dims: usize, scale: f64, centroids: &[f64]) -> Result<Vec<f64>> {
+    if dims == 0 || !dims.is_multiple_of(3) {
+        return Err(param(format!("a frame must hold 3 x nodes values, got {dims}")));
+    }
+    if positions.len() != frames * dims {
+        return Err(LearnError::Shape {
+            what: "normalised positions".into(),
+            expected: frames * dims,
+            got: positions.len(),
+        });
+    }
+    if centroids.len() != frames * 3 {
+        return Err(LearnError::Shape {
+            what: "centroids (frames x 3)".into(),
+            expected: frames * 3,
+            got: centroids.len(),
+        });
+    }
+    if !(scale > 0.0) || !scale.is_finite() {
+        return Err(param(format!("scale must be positive and finite, got {scale}")));
+    }
+    check_finite("the normalised positions", positions)?;
+    check_finite("the centroids", centroids)?;
+    let nodes = dims / 3;
+    let mut out = vec![0.0; frames * dims];
+    for t in 0..frames {
+        for v in 0..nodes {
+            for a in 0..3 {
+                let k = t * dims + 3 * v + a;
+                out[k] = positions[k] * scale + centroids[3 * t + a];
+            }
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(frames: usize, nodes: usize) -> Vec<f64> {
+        let mut d = Vec::new();
+        for t in 0..frames {
+            for v in 0..nodes {
+                let a = v as f64 * 0.7;
+                d.push(10.0 + 30.0 * a.cos() + 0.5 * t as f64);
+                d.push(-5.0 + 40.0 * a.sin() + 0.1 * (t * v) as f64 / nodes as f64);
+                d.push(200.0 + 3.0 * (a * 3.0).sin() - 0.2 * t as f64);
+            }
+        }
+        d
+    }
+
+    #[test]
+    fn round_trip_and_unit_base_size() {
+        let (frames, nodes) = (7, 40);
+        let d = sample(frames, nodes);
+        let n = normalize(&d, frames, 3 * nodes).unwrap();
+        let back = denormalize(&n.positions, frames, 3 * nodes, n.scale, &n.centroids).unwrap();
+        let max_abs = d.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        for (a, b) in d.iter().zip(&back) {
+            assert!((a - b).abs() <= 1e-13 * max_abs);
+        }
+        // Normalised base: centroid zero, RMS radius one.
+        let base = &n.positions[..3 * nodes];
+        let mut c = [0.0; 3];
+        let mut ss = 0.0;
+        for v in 0..nodes {
+            for a in 0..3 {
+                c[a] += base[3 * v + a];
+                ss += base[3 * v + a] * base[3 * v + a];
+            }
+        }
+        for ca in c {
+            assert!(ca.abs() < 1e-12);
+        }
+        assert!(((ss / nodes as f64).sqrt() - 1.0).abs() < 1e-12);
+        // Every frame is centred, and displacement row 0 vanishes.
+        for t in 0..frames {
+            for a in 0..3 {
+                let s: f64 = (0..nodes).map(|v| n.positions[t * 3 * nodes + 3 * v + a]).sum();
+                assert!(s.abs() < 1e-11);
+            }
+        }
+        assert!(n.displacements[..3 * nodes].iter().all(|v| *v == 0.0));
+    }
+
+    #[test]
+    fn invariant_to_translation_and_scale() {
+        let (frames, nodes) = (4, 25);
+        let d = sample(frames, nodes);
+        let d2: Vec<f64> = d.iter().enumerate().map(|(i, v)| 3.0 * v + [1.0, -7.0, 2.5][i % 3]).collect();
+        let a = normalize(&d, frames, 3 * nodes).unwrap();
+        let b = normalize(&d2, frames, 3 * nodes).unwrap();
+        assert!((b.scale / a.scale - 3.0).abs() < 1e-12);
+        for (x, y) in a.positions.iter().zip(&b.positions) {
+            assert!((x - y).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn rejects_bad_input() {
+        assert!(normalize(&[1.0; 6], 2, 4).is_err());
+        assert!(normalize(&[1.0; 5], 2, 3).is_err());
+        assert!(normalize(&[1.0; 6], 2, 3).is_err()); // single node: zero size
+        assert!(normalize(&[f64::NAN, 0.0, 0.0, 1.0, 1.0, 1.0], 1, 6).is_err());
+    }
+}

@@ -1,0 +1,273 @@
+use super::*;
+use crate::register::kernel::distance::ScanDistanceParams;
+use synthetic::{Rng, ScanSpec};
+
+/// Small, fast problem: 1080-vertex model, ~10K-point scan of the warped
+/// shape with noise 0.05 mm, a 12 mm hole and 2 % stray points.
+type Problem = (synthetic::Surface, Vec<[f64; 3]>, Vec<(usize, [f64; 3])>);
+
+fn problem() -> Problem {
+    let model = synthetic::model(30, 36);
+    let scan = synthetic::scan(&ScanSpec { n: 100, ..Default::default() });
+    let cons = synthetic::constraints(&model, 30, 36, 25);
+    (model, scan, cons)
+}
+
+fn fast_params() -> FitParams {
+    FitParams { lattice: LatticeStart::CellSize(50.0), levels: 2, max_iterations: 8, ..Default::default() }
+}
+
+/// Mean and 99th percentile of the distance from `verts` to the true warped
+/// surface, over vertices whose foot point is on the truth sampling.
+fn truth_error(verts: &[[f64; 3]]) -> (f64, f64) {
+    let truth = ScanDistance::build(
+        &synthetic::truth(250),
+        &ScanDistanceParams { outlier_factor: f64::INFINITY, ..Default::default() },
+    )
+    .unwrap();
+    let mut e: Vec<f64> = truth.query_many(verts).iter().filter(|m| m.usable()).map(|m| m.signed.abs()).collect();
+    e.sort_by(|a, b| a.total_cmp(b));
+    (e.iter().sum::<f64>() / e.len() as f64, e[e.len() * 99 / 100])
+}
+
+#[test]
+fn recovers_a_known_smooth_warp_and_meets_constraints() {
+    let (model, scan, cons) = problem();
+    let (before, _) = truth_error(&model.vertices);
+    assert!(before > 1.0, "test is too easy: {before}");
+    let r = fit(&model.vertices, &model.faces, &scan, &cons, &fast_params()).unwrap();
+    let (mean, p99) = truth_error(&r.vertices);
+    assert!(mean < 0.05, "mean surface error {mean} mm (before {before})");
+    assert!(p99 < 0.3, "p99 surface error {p99} mm");
+    assert!(r.constraint_residual_max < 0.01, "{}", r.constraint_residual_max);
+    for (v, t) in &cons {
+        let p = r.vertices[*v];
+        let d = ((p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2) + (p[2] - t[2]).powi(2)).sqrt();
+        assert!(d < 0.01);
+    }
+    assert!(r.iterations >= 2);
+    assert!(r.energy.iter().all(|e| e.is_finite()));
+    assert!(r.inlier_fraction > 0.8);
+    assert_eq!(r.levels.len(), 2);
+    assert_eq!(r.levels[1].cells[0], 2 * r.levels[0].cells[0]);
+}
+
+#[test]
+fn constraints_hold_even_against_the_data() {
+    // Targets pulled 3 mm off the scan along the camera axis: the data term
+    // disagrees, the constraints must still hold exactly.
+    let (model, scan, mut cons) = problem();
+    cons.truncate(9);
+    for (_, t) in cons.iter_mut() {
+        t[2] -= 3.0;
+    }
+    let params = FitParams { levels: 1, ..fast_params() };
+    let r = fit(&model.vertices, &model.faces, &scan, &cons, &params).unwrap();
+    assert!(r.constraint_residual_max < 0.01, "{}", r.constraint_residual_max);
+}
+
+#[test]
+fn bit_identical_across_thread_counts() {
+    let (model, scan, cons) = problem();
+    let params = FitParams { levels: 1, max_iterations: 4, ..fast_params() };
+    let run = |t: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build()
+            .unwrap()
+            .install(|| fit(&model.vertices, &model.faces, &scan, &cons, &params).unwrap())
+    };
+    let a = run(1);
+    let b = run(2);
+    let bits = |r: &FitResult| -> Vec<u64> {
+        r.vertices.iter().flatten().chain(r.energy.iter()).chain(r.displacements.iter()).map(|x| x.to_bits()).collect()
+    };
+    assert_eq!(bits(&a), bits(&b));
+}
+
+/// A planar scan (so the distance function is exactly linear) and a flat
+/// model just above it: used to check the solver pieces against definitions.
+fn plane_setup() -> (Lattice, Vec<Sample>, ScanDistance, FitParams) {
+    let mut scan = Vec::new();
+    for j in 0..60 {
+        for i in 0..60 {
+            let (x, y) = (i as f64 - 30.0, j as f64 - 30.0);
+            scan.push([x, y, 500.0 + 0.2 * x - 0.1 * y]);
+        }
+    }
+    let sd = ScanDistance::build(&scan, &ScanDistanceParams::default()).unwrap();
+    let mut samples = Vec::new();
+    let mut rng = Rng(5);
+    for _ in 0..300 {
+        let x = -20.0 + 40.0 * rng.uniform();
+        let y = -20.0 + 40.0 * rng.uniform();
+        let o = [-1.0, 0.0, 1.0][(rng.uniform() * 3.0) as usize];
+        samples.push(Sample {
+            pos: Vector3::new(x, y, 497.0 + 0.2 * x - 0.1 * y + 2.0 * rng.uniform()),
+            value: o,
+            surface: o == 0.0,
+        });
+    }
+    let pts: Vec<[f64; 3]> = samples.iter().map(|s| [s.pos[0], s.pos[1], s.pos[2]]).collect();
+    let lat = Lattice::around_points(&pts, [3, 3, 2], 4.0).unwrap();
+    let params = FitParams {
+        loss: RobustLoss::Huber { k: 10.0 },
+        max_distance: 50.0,
+        reject_rim: false,
+        smoothness: 50.0,
+        ..Default::default()
+    };
+    (lat, samples, sd, params)
+}
+
+#[test]
+fn gradient_matches_finite_differences_of_the_energy() {
+    let (lat, samples, sd, params) = plane_setup();
+    let sys = build_level(&lat, &samples, &[], params.smoothness, usize::MAX).unwrap();
+    let mut rng = Rng(9);
+    let mut d = vec![0.0; lat.num_params()];
+    for &n in &sys.active_nodes {
+        for c in 0..3 {
+            d[n as usize * 3 + c] = 0.3 * (rng.uniform() - 0.5);
+        }
+    }
+    let ev = evaluate(&sys, &samples, &d, &sd, &params);
+    let (_, g) = assemble(&sys, &lat, &ev, &d, &params);
+    let e_at = |dd: &[f64]| {
+        let ev = evaluate(&sys, &samples, dd, &sd, &params);
+        energy(&sys, &lat, &ev, &ev, dd, &params).0
+    };
+    let h = 1e-5;
+    for a in [0usize, 7, sys.active_nodes.len() / 2, sys.active_nodes.len() - 1] {
+        for c in 0..3 {
+            let idx = sys.active_nodes[a] as usize * 3 + c;
+            let mut dp = d.clone();
+            let mut dm = d.clone();
+            dp[idx] += h;
+            dm[idx] -= h;
+            let fd = (e_at(&dp) - e_at(&dm)) / (2.0 * h);
+            // g is half the gradient (the factor 2 is dropped in H and g).
+            let an = 2.0 * g[3 * a + c];
+            assert!((fd - an).abs() < 1e-6 * (1.0 + an.abs()), "node {a} comp {c}: fd {fd} vs {an}");
+        }
+    }
+}
+
+#[test]
+fn constrained_step_matches_a_dense_kkt_solve() {
+    let (lat, samples, sd, params) = plane_setup();
+    let cons: Vec<(Vector3<f64>, Vector3<f64>)> = [3usize, 50, 120, 222]
+        .iter()
+        .map(|&i| {
+            let p = samples[i].pos;
+            (p, p + Vector3::new(0.5, -0.3, 1.0))
+        })
+        .collect();
+    let sys = build_level(&lat, &samples, &cons, params.smoothness, usize::MAX).unwrap();
+    let d = vec![0.0; lat.num_params()];
+    let ev = evaluate(&sys, &samples, &d, &sd, &params);
+    let (blocks, g) = assemble(&sys, &lat, &ev, &d, &params);
+    let cres = constraint_residual(&sys, &cons, &d);
+    let mu = 1e-4;
+    let mut lv = Vec::new();
+    let step = constrained_step(&sys, &blocks, &g, mu, &cres, &mut lv).unwrap();
+    // Dense H from the stored lower triangle.
+    let n = 3 * sys.active_nodes.len();
+    let m = 3 * cons.len();
+    let mut kkt = DMatrix::<f64>::zeros(n + m, n + m);
+    for j in 0..n {
+        for k in sys.col_ptr[j]..sys.col_ptr[j + 1] {
+            let i = sys.row_idx[k];
+            let v = blocks[sys.scalar_src[k] as usize];
+            kkt[(i, j)] = v;
+            kkt[(j, i)] = v;
+        }
+        kkt[(j, j)] += mu;
+    }
+    for (ci, pw) in sys.cons_weights.iter().enumerate() {
+        for c in 0..3 {
+            for l in 0..64 {
+                let a = sys.active_of[pw.nodes[l] as usize] as usize;
+                kkt[(n + 3 * ci + c, 3 * a + c)] = pw.w[l];
+                kkt[(3 * a + c, n + 3 * ci + c)] = pw.w[l];
+            }
+        }
+    }
+    let mut rhs = DVector::<f64>::zeros(n + m);
+    for i in 0..n {
+        rhs[i] = -g[i];
+    }
+    for i in 0..m {
+        rhs[n + i] = cres[i];
+    }
+    let sol = kkt.lu().solve(&rhs).unwrap();
+    let scale = sol.rows(0, n).amax();
+    for i in 0..n {
+        assert!((sol[i] - step[i]).abs() < 1e-8 * scale.max(1.0), "{i}: {} vs {}", sol[i], step[i]);
+    }
+    // The step meets the linearised constraints.
+    let mut d_new = d.clone();
+    for (a, &node) in sys.active_nodes.iter().enumerate() {
+        for c in 0..3 {
+            d_new[node as usize * 3 + c] += step[3 * a + c];
+        }
+    }
+    let after = constraint_residual(&sys, &cons, &d_new);
+    assert!(after.iter().all(|r| r.abs() < 1e-10), "{after:?}");
+}
+
+#[test]
+fn bad_input_is_reported() {
+    let (model, scan, cons) = problem();
+    let p = fast_params();
+    let err = fit(&model.vertices, &model.faces, &scan, &[(999_999, [0.0; 3])], &p);
+    assert!(matches!(err, Err(RegisterError::BadConstraint { index: 0, .. })));
+    let err = fit(&model.vertices, &model.faces, &scan, &[(0, [f64::NAN, 0.0, 0.0])], &p);
+    assert!(matches!(err, Err(RegisterError::BadConstraint { .. })));
+    let err = fit(&model.vertices, &[], &scan, &cons, &p);
+    assert!(matches!(err, Err(RegisterError::BadModel(_))));
+    let err = fit(&model.vertices, &[[0, 1, 99_999]], &scan, &cons, &p);
+    assert!(matches!(err, Err(RegisterError::BadModel(_))));
+    let bad = FitParams { levels: 0, ..fast_params() };
+    assert!(matches!(fit(&model.vertices, &model.faces, &scan, &cons, &bad), Err(RegisterError::BadParameter(_))));
+    // One vertex with two different targets cannot be satisfied.
+    let v = cons[0].0;
+    let conflicting = [(v, [0.0, 0.0, 600.0]), (v, [1.0, 0.0, 600.0])];
+    let one = FitParams { levels: 1, ..fast_params() };
+    assert!(matches!(
+        fit(&model.vertices, &model.faces, &scan, &conflicting, &one),
+        Err(RegisterError::DegenerateConstraints(_))
+    ));
+    assert!(matches!(fit(&model.vertices, &model.faces, &scan[..5], &cons, &one), Err(RegisterError::Distance(_))));
+}
+
+#[test]
+fn initial_fit_from_a_displaced_similar_model() {
+    // The model is the generic shape scaled by 0.95, rotated and shifted; the
+    // landmark pairs bring it back, ICP refines, the FFD recovers the warp.
+    let (model, scan, cons) = problem();
+    let off = Similarity {
+        rotation: nalgebra::Rotation3::from_euler_angles(0.05, -0.04, 0.08).into_inner(),
+        scale: 0.95,
+        translation: Vector3::new(8.0, -5.0, 20.0),
+    };
+    let moved = off.apply_all(&model.vertices);
+    let params = InitialFitParams { fit: fast_params(), ..Default::default() };
+    let r = fit_initial(&moved, &model.faces, &scan, &cons, &params).unwrap();
+    let (mean, _) = truth_error(&r.fit.vertices);
+    assert!(mean < 0.05, "mean surface error {mean} mm");
+    assert!(r.fit.constraint_residual_max < 0.01);
+    assert!((r.landmark_transform.scale * 0.95 - 1.0).abs() < 0.03);
+}
+
+#[test]
+fn fits_without_constraints() {
+    let (model, scan, _) = problem();
+    let params = FitParams { levels: 1, ..fast_params() };
+    let r = fit(&model.vertices, &model.faces, &scan, &[], &params).unwrap();
+    let (mean, _) = truth_error(&r.vertices);
+    assert!(mean < 0.1, "mean surface error {mean} mm");
+    assert_eq!(r.constraint_residual_max, 0.0);
+    // The logged energies stay finite.
+    assert!(r.energy.iter().all(|e| e.is_finite()));
+}

@@ -1,0 +1,6 @@
+//! Kernels of the registration stage.
+
+pub mod distance;
+pub mod ffd;
+pub mod fit;
+pub mod rigid;

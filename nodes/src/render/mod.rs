@@ -1,0 +1,3 @@
+//! See kernel/.
+
+pub mod kernel;
