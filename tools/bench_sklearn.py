@@ -5,7 +5,7 @@ examples/bench_learn.rs (same closed-form data), so the ratios can be recorded.
     x[t, a] = sin(f_a s_t + p_a) + 0.01 sin(12.9898 t + 78.233 a),
     s_t = 3 t / (T - 1), f_a = 1 + 0.25 (a mod 7), p_a = 0.37 a.
 
-Run from the scratch workspace root: venv/bin/python learn/tools/bench_sklearn.py
+Run from the repository root: python3 tools/bench_sklearn.py
 """
 import time
 

@@ -1,10 +1,10 @@
 #!/usr/bin/env python3
-"""Compare ff_learn's LLE with scikit-learn's LocallyLinearEmbedding(method="standard",
+"""Compare faceflow (learn)'s LLE with scikit-learn's LocallyLinearEmbedding(method="standard",
 eigen_solver="dense") on several data sets, by the orthogonal Procrustes residual
 (sign and rotation allowed, no scale): |A Q - B|_F / |B|_F.
 
-Run from the scratch workspace root after `cargo build --release --example lle_cli -p ff_learn`:
-    venv/bin/python learn/tools/compare_lle.py [path/to/lle_cli]
+Run from the repository root after `cargo build --release --example lle_cli -p faceflow-nodes`:
+    python3 tools/compare_lle.py [path/to/lle_cli]
 """
 import os
 import subprocess

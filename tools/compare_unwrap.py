@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
-"""Compare ff_decode's quality-guided spatial unwrapping with scikit-image.
+"""Compare faceflow (fringe)'s quality-guided spatial unwrapping with scikit-image.
 
 Usage:
-    cargo run --release -p ff_decode --example dump_unwrap -- DIR
+    cargo run --release -p faceflow-nodes --example dump_unwrap -- DIR
     python tools/compare_unwrap.py DIR
 
 For every case dumped by the example (raw little-endian float32 wrapped phase, uint8

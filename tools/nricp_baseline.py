@@ -3,7 +3,7 @@
 
 Runs trimesh's optimal-step non-rigid ICP (Amberg et al. 2007,
 ``trimesh.registration.nricp_amberg``) on the problem written by
-``cargo run --release -p ff_register --example dump_problem -- DIR``, and
+``cargo run --release -p faceflow-nodes --example dump_problem -- DIR``, and
 reports its surface error and time next to the FFD fit stored in the same
 folder. Both meshes are measured the same way: the distance from each
 vertex to the ground-truth warped surface (``truth.obj``), over vertices whose
@@ -40,7 +40,7 @@ def surface_error(verts, truth, tree, normals):
 
 
 def main():
-    folder = sys.argv[1] if len(sys.argv) > 1 else "/tmp/ff_register_problem"
+    folder = sys.argv[1] if len(sys.argv) > 1 else "/tmp/faceflow_register_problem"
     model = trimesh.load(f"{folder}/model.obj", process=False)
     truth = trimesh.load(f"{folder}/truth.obj", process=False)
     scan = np.loadtxt(f"{folder}/scan.xyz")
@@ -56,7 +56,7 @@ def main():
     rows = []
     m0 = err(model.vertices)
     rows.append(("undeformed model", m0, None))
-    rows.append(("FFD default (ff_register)", err(ffd.vertices), ffd_info["seconds"]))
+    rows.append(("FFD default (faceflow)", err(ffd.vertices), ffd_info["seconds"]))
     try:
         trk = trimesh.load(f"{folder}/ffd_tracking.obj", process=False)
         trk_info = json.load(open(f"{folder}/ffd_tracking.json"))

@@ -1,5 +1,5 @@
 # Prototype of the region rules of face.model (level 0, MediaPipe cm units), with a preview image.
-# Usage: venv/bin/python tools/regions_preview.py out.png
+# Usage: python3 tools/regions_preview.py out.png
 import numpy as np, json, sys
 from PIL import Image, ImageDraw
 D = 'datasets/mediapipe-face/'

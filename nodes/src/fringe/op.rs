@@ -24,7 +24,7 @@ impl Op for FringeDecode {
          120 Hz). Colour from the texture image when `textures` is connected. No NaN or infinite coordinate leaves."
     }
     fn version(&self) -> u32 {
-        1
+        3
     }
     fn params(&self) -> Vec<ParamDecl> {
         let d = DecodeConfig::default();
@@ -38,6 +38,18 @@ impl Op for FringeDecode {
             ParamDecl::new("max_phase_step", ParamTy::Float { min: Some(0.0), max: None }, d.spatial.max_phase_step as f64, "spatial: mask pixels whose wrapped phase jumps more than this (rad) to a neighbour (grazing silhouettes); >= pi gives plain Herráez"),
             ParamDecl::new("min_group_size", ParamTy::Int { min: Some(1), max: None }, d.spatial.min_group_size as i64, "spatial: smaller unwrapped groups are dropped"),
             ParamDecl::new("unresolved", ParamTy::Choice(vec!["drop", "prior"]), "drop", "spatial: groups the marker does not reach are dropped, or placed by the working-distance prior"),
+            ParamDecl::new(
+                "despeckle_mm",
+                ParamTy::Float { min: Some(0.0), max: None },
+                2.0,
+                "drop a point whose depth differs by more than this from the median depth of the decoded points in its 5 x 5 pixel neighbourhood (isolated wrong-order or wrong-column pixels); 0 keeps every point",
+            ),
+            ParamDecl::new(
+                "speckle_px",
+                ParamTy::Int { min: Some(0), max: None },
+                200,
+                "then drop connected patches (4-neighbours whose depths differ by less than despeckle_mm) of fewer than this many points, as OpenCV's filterSpeckles: small islands decoded with a wrong fringe order; 0 keeps them",
+            ),
         ]
     }
     fn inputs(&self) -> Vec<PortDecl> {
@@ -112,10 +124,14 @@ impl Op for FringeDecode {
                         .map_err(|e| OpError::new(format!("subject {subject} frame at image {s}: {e}")))
                 })
                 .collect::<Result<_, _>>()?;
+            let despeckle = p.f64("despeckle_mm")?;
+            let (w, h) = (rig.camera.width as usize, rig.camera.height as usize);
             for (f, (d, &s)) in decoded.iter().zip(&starts).enumerate() {
                 let pts = &d.points;
+                let mut keep = despeckle_mask(pts, w, h, despeckle);
+                speckle_filter(pts, w, h, despeckle, p.usize("speckle_px")?, &mut keep);
                 let tex = textures.as_ref().and_then(|t| t.get(&subject)).and_then(|t| t.get(s / per_block));
-                for k in 0..pts.u.len() {
+                for (k, _) in keep.iter().enumerate().filter(|(_, kept)| **kept) {
                     cols.subject.push(subject.clone());
                     cols.frame.push(f as u32);
                     cols.u.push(pts.u[k]);
@@ -144,6 +160,98 @@ impl Op for FringeDecode {
             }
         }
         Ok(cols.into_outputs(textures.is_some()))
+    }
+}
+
+/// Points to keep: depth within `tol` of the median depth of the decoded points in the
+/// 5 x 5 neighbourhood (at least 5 of them). A pure function of the points, so the
+/// result does not depend on the thread count.
+pub fn despeckle_mask(pts: &super::kernel::Points, w: usize, h: usize, tol: f64) -> Vec<bool> {
+    let n = pts.u.len();
+    if tol <= 0.0 {
+        return vec![true; n];
+    }
+    let mut depth = vec![f32::NAN; w * h];
+    for k in 0..n {
+        depth[pts.v[k] as usize * w + pts.u[k] as usize] = pts.z[k];
+    }
+    (0..n)
+        .into_par_iter()
+        .map(|k| {
+            let (u, v) = (pts.u[k] as i64, pts.v[k] as i64);
+            let mut nb = [0f32; 25];
+            let mut m = 0;
+            for dv in -2..=2i64 {
+                for du in -2..=2i64 {
+                    let (x, y) = (u + du, v + dv);
+                    if x < 0 || y < 0 || x >= w as i64 || y >= h as i64 {
+                        continue;
+                    }
+                    let z = depth[y as usize * w + x as usize];
+                    if z.is_finite() {
+                        nb[m] = z;
+                        m += 1;
+                    }
+                }
+            }
+            if m < 5 {
+                return false;
+            }
+            let s = &mut nb[..m];
+            s.sort_by(f32::total_cmp);
+            let med = s[m / 2] as f64;
+            (pts.z[k] as f64 - med).abs() <= tol
+        })
+        .collect()
+}
+
+/// Drops connected patches of kept points smaller than `min_size` (4-connectivity,
+/// neighbours joined when their depths differ by less than `tol`).
+pub fn speckle_filter(pts: &super::kernel::Points, w: usize, h: usize, tol: f64, min_size: usize, keep: &mut [bool]) {
+    if min_size == 0 || tol <= 0.0 {
+        return;
+    }
+    let n = pts.u.len();
+    let mut at = vec![usize::MAX; w * h];
+    for k in 0..n {
+        if keep[k] {
+            at[pts.v[k] as usize * w + pts.u[k] as usize] = k;
+        }
+    }
+    let mut parent: Vec<usize> = (0..n).collect();
+    fn find(p: &mut [usize], mut x: usize) -> usize {
+        while p[x] != x {
+            p[x] = p[p[x]];
+            x = p[x];
+        }
+        x
+    }
+    for (k, _) in keep.iter().enumerate().filter(|(_, kept)| **kept) {
+        let (u, v) = (pts.u[k] as usize, pts.v[k] as usize);
+        for (x, y) in [(u + 1, v), (u, v + 1)] {
+            if x >= w || y >= h {
+                continue;
+            }
+            let j = at[y * w + x];
+            if j != usize::MAX && (pts.z[k] as f64 - pts.z[j] as f64).abs() < tol {
+                let (a, b) = (find(&mut parent, k), find(&mut parent, j));
+                if a != b {
+                    parent[a.max(b)] = a.min(b);
+                }
+            }
+        }
+    }
+    let mut size = vec![0usize; n];
+    for (k, kept) in keep.iter().enumerate() {
+        if *kept {
+            let r = find(&mut parent, k);
+            size[r] += 1;
+        }
+    }
+    for (k, kept) in keep.iter_mut().enumerate() {
+        if *kept && size[find(&mut parent, k)] < min_size {
+            *kept = false;
+        }
     }
 }
 
@@ -199,5 +307,68 @@ impl Cols {
             ("points", io::u32s(s.iter().map(|x| x.8 as u32))),
         ]);
         Outputs::from([("points".into(), io::table(c)), ("stats".into(), stats)])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::kernel::Points;
+    use super::*;
+
+    /// A tilted plane of points on a 40 x 40 grid with an island of 30 wrong-depth
+    /// points and 3 single wrong pixels.
+    fn scene() -> (Points, Vec<bool>) {
+        let mut p = Points::default();
+        let mut wrong = Vec::new();
+        for v in 0..40u16 {
+            for u in 0..40u16 {
+                let mut z = 700.0 + 0.4 * u as f32 + 0.2 * v as f32;
+                let island = (5..11).contains(&u) && (20..25).contains(&v);
+                let single = (u, v) == (30, 5) || (u, v) == (33, 33) || (u, v) == (2, 38);
+                if island {
+                    z += 16.0;
+                }
+                if single {
+                    z -= 9.0;
+                }
+                p.u.push(u);
+                p.v.push(v);
+                p.x.push(u as f32);
+                p.y.push(v as f32);
+                p.z.push(z);
+                p.quality.push(0.3);
+                wrong.push(island || single);
+            }
+        }
+        (p, wrong)
+    }
+
+    #[test]
+    fn the_median_filter_drops_single_wrong_pixels_and_keeps_a_slope() {
+        let (p, wrong) = scene();
+        let keep = despeckle_mask(&p, 40, 40, 1.0);
+        for k in 0..keep.len() {
+            let island = wrong[k] && p.z[k] > 710.0 + 0.4 * p.u[k] as f32;
+            if wrong[k] && !island {
+                assert!(!keep[k], "single wrong pixel {k} kept");
+            }
+            if !wrong[k] {
+                assert!(keep[k], "good pixel {k} dropped");
+            }
+        }
+    }
+
+    #[test]
+    fn the_speckle_filter_drops_small_islands_only() {
+        let (p, wrong) = scene();
+        let mut keep = vec![true; p.u.len()];
+        speckle_filter(&p, 40, 40, 1.0, 50, &mut keep);
+        for k in 0..keep.len() {
+            assert_eq!(keep[k], !wrong[k], "pixel ({}, {})", p.u[k], p.v[k]);
+        }
+        // Disabled, everything stays.
+        let mut all = vec![true; p.u.len()];
+        speckle_filter(&p, 40, 40, 1.0, 0, &mut all);
+        assert!(all.iter().all(|k| *k));
     }
 }
