@@ -3,8 +3,6 @@
 
 mod common;
 
-use std::sync::Arc;
-
 use common::*;
 
 fn plugin_graph(node: &str) -> String {
@@ -165,5 +163,4 @@ fn the_python_example_smooths_over_time() {
     // The first frame averages frames 0..=2 only.
     let mean0: f64 = (0..=2).map(|f| raw[idx("s2", f)].2[0]).sum::<f64>() / 3.0;
     assert!((smooth[idx("s2", 0)].2[0] - mean0).abs() < 1e-12);
-    let _ = Arc::new(());
 }

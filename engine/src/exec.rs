@@ -335,7 +335,6 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
                                 &plan_keys(&plan),
                                 &plan.params_hash,
                                 &plan.input_keys,
-                                &ports,
                                 &manifests,
                                 0,
                                 0,
@@ -696,18 +695,7 @@ fn compute_node(
             partition: unit.subject.as_deref(),
             progress: &frac,
         };
-        let result: Result<crate::op::Outputs, OpError> = pool.install(|| {
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| node.op.run(&ctx, &inputs_v))).unwrap_or_else(
-                |p| {
-                    let msg = p
-                        .downcast_ref::<String>()
-                        .cloned()
-                        .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
-                        .unwrap_or_else(|| "panic".into());
-                    Err(OpError::new(format!("internal error (a bug in op `{}`): {msg}", node.op.name())))
-                },
-            )
-        });
+        let result = run_guarded(node, &ctx, &inputs_v, &pool);
         let outputs = match result {
             Ok(o) => o,
             Err(e) => {
@@ -743,7 +731,6 @@ fn compute_node(
         &plan_keys(plan),
         &plan.params_hash,
         &plan.input_keys,
-        &ports,
         &manifests,
         t0.elapsed().as_millis() as u64,
         computed_ms,
@@ -793,6 +780,25 @@ fn check_outputs<'a>(
     Ok(rows)
 }
 
+/// Runs an op in its pool; a panic becomes an error naming the op as buggy.
+fn run_guarded(
+    node: &Node,
+    ctx: &RunCtx<'_>,
+    inputs: &Inputs,
+    pool: &rayon::ThreadPool,
+) -> Result<crate::op::Outputs, OpError> {
+    pool.install(|| {
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| node.op.run(ctx, inputs))).unwrap_or_else(|p| {
+            let msg = p
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "panic".into());
+            Err(OpError::new(format!("internal error (a bug in op `{}`): {msg}", node.op.name())))
+        })
+    })
+}
+
 /// Runs a sink: whole inputs, no cache, outputs kept in memory.
 #[allow(clippy::too_many_arguments)]
 fn run_sink(
@@ -815,9 +821,7 @@ fn run_sink(
     let node_id = node.id.clone();
     let frac = move |f: f64| progress.progress(&node_id, f);
     let ctx = RunCtx { node: &node.id, params: &node.params, threads, partition: None, progress: &frac };
-    let outputs = pool
-        .install(|| std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| node.op.run(&ctx, &inputs_v))))
-        .unwrap_or_else(|_| Err(OpError::new(format!("internal error (a bug in op `{}`)", node.op.name()))))
+    let outputs = run_guarded(node, &ctx, &inputs_v, pool)
         .map_err(|e| format!("node `{}` (op `{}`) failed: {}", node.id, node.op.name(), e.message))?;
     check_outputs(node, registry, &node.id, &outputs)?;
     let ms = t0.elapsed().as_millis() as u64;
@@ -846,8 +850,7 @@ fn run_sink(
             Arc::new(st)
         })
         .collect();
-    let mut record =
-        NodeRecord::finished(node, &plan_keys(plan), &plan.params_hash, &plan.input_keys, &ports, &[], ms, ms);
+    let mut record = NodeRecord::finished(node, &plan_keys(plan), &plan.params_hash, &plan.input_keys, &[], ms, ms);
     record.rows = outputs.values().map(|b| b.num_rows() as u64).sum();
     Ok(NodeDone { ports, record })
 }

@@ -1,13 +1,12 @@
 //! Run records: `.faceflow/runs/<time>-<graph>.json`, one per run.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use serde::{Deserialize, Serialize};
 
 use crate::cache::Manifest;
-use crate::exec::{Outcome, PortState};
+use crate::exec::Outcome;
 use crate::graph::{Graph, Node};
 
 /// What one run did.
@@ -71,7 +70,6 @@ impl NodeRecord {
         keys: &[(Option<String>, String)],
         params_hash: &str,
         input_keys: &[String],
-        _ports: &[Arc<PortState>],
         manifests: &[Manifest],
         wall_ms: u64,
         compute_ms: u64,

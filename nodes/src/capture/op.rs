@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use arrow_array::cast::AsArray;
 use arrow_array::{ArrayRef, BinaryArray, RecordBatch};
-use arrow_schema::{Field, Schema};
+use arrow_schema::Schema;
 use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, PathRole, PortDecl, RunCtx};
 
 use super::kernel::{
@@ -299,7 +299,6 @@ impl Op for SaveCapture {
                 ("path", io::strings(cap.subjects.iter().map(|s| dir.join(&s.name).display().to_string()))),
             ]),
         );
-        let _ = Field::new("x", arrow_schema::DataType::Utf8, false);
         Ok(out)
     }
 }

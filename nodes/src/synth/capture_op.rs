@@ -1,7 +1,7 @@
 //! `synth.capture`: synthetic subjects rendered through the projector-camera model into
 //! a capture (SPEC §4), with the ground truth of every camera image.
 
-use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, PathRole, PortDecl, RunCtx};
+use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, PortDecl, RunCtx};
 use rayon::prelude::*;
 
 use super::kernel::TruthFrame;
@@ -79,11 +79,6 @@ impl Op for SynthCapture {
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = subject_params();
-        p.push(ParamDecl::required(
-            "mediapipe",
-            ParamTy::Path(PathRole::InputDir),
-            "folder of the generic model (datasets/mediapipe-face), for the landmarks and the correspondence",
-        ));
         p.push(ParamDecl::new(
             "frames",
             ParamTy::Int { min: Some(1), max: Some(100_000) },
@@ -187,7 +182,7 @@ impl Op for SynthCapture {
         let (c, t, l) = capture_tables(&cap);
         let mut out = Outputs::from([("capture".into(), c), ("textures".into(), t), ("landmarks".into(), l)]);
         truth_tables(&synth, &truth, &mut out);
-        out.insert("correspondence".into(), correspondence_table(&face_model, &synth.ict)?);
+        out.insert("correspondence".into(), correspondence_table(&corr));
         Ok(out)
     }
 }

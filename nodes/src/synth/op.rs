@@ -84,6 +84,11 @@ pub fn subject_params() -> Vec<ParamDecl> {
             "head motion for every subject: seed, rotation_amplitude_deg, translation_amplitude_mm (bounds per \
              component), min_frequency_hz, max_frequency_hz, pivot_mm, anchor_mm (ICT frame), working_distance_mm",
         ),
+        ParamDecl::required(
+            "mediapipe",
+            ParamTy::Path(PathRole::InputDir),
+            "folder of the generic model (datasets/mediapipe-face), for the feature-point correspondence (and synth.capture's landmarks)",
+        ),
         ParamDecl::new(
             "identity",
             ParamTy::Table,
@@ -292,11 +297,6 @@ impl Op for SynthTruth {
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = subject_params();
-        p.push(ParamDecl::required(
-            "mediapipe",
-            ParamTy::Path(PathRole::InputDir),
-            "folder of the generic model (datasets/mediapipe-face), for the feature-point correspondence",
-        ));
         p.push(ParamDecl::new("frames", ParamTy::Int { min: Some(1), max: Some(100_000) }, 150, "frames per subject"));
         p.push(ParamDecl::new(
             "fps",
@@ -320,18 +320,15 @@ impl Op for SynthTruth {
         let mut out = Outputs::new();
         truth_tables(&synth, &frames, &mut out);
         let face = crate::face::op::load_model(&ctx.params.path("mediapipe")?, &Default::default())?;
-        out.insert("correspondence".into(), correspondence_table(&face, &synth.ict)?);
+        let corr = feature_vertices_on_ict(&face, &synth.ict).map_err(|e| OpError::new(e.to_string()))?;
+        out.insert("correspondence".into(), correspondence_table(&corr));
         Ok(out)
     }
 }
 
 /// Feature point -> ICT vertex table.
-pub fn correspondence_table(
-    face: &crate::face::kernel::FaceModel,
-    ict: &IctModel,
-) -> Result<arrow_array::RecordBatch, OpError> {
-    let c = feature_vertices_on_ict(face, ict).map_err(|e| OpError::new(e.to_string()))?;
-    Ok(io::table(vec![
+pub fn correspondence_table(c: &[super::kernel::FeatureOnIct]) -> arrow_array::RecordBatch {
+    io::table(vec![
         ("name", io::strings(c.iter().map(|x| x.name.as_str()))),
         ("vertex", io::u32s(c.iter().map(|x| x.vertex))),
         (
@@ -348,5 +345,5 @@ pub fn correspondence_table(
                 Correspondence::Nearest(d) => d,
             })),
         ),
-    ]))
+    ])
 }

@@ -188,7 +188,6 @@ impl Op for Concat {
             )));
         }
         let t = arrow_select::concat::concat_batches(&a.schema(), [a, b])?;
-        let _ = t.column(0).len();
         Ok(Outputs::from([("table".to_string(), t)]))
     }
 }
