@@ -25,7 +25,7 @@ pub fn op_markdown(reg: &Registry, name: &str) -> Option<String> {
                 p.name,
                 p.kind,
                 if p.optional { "no" } else { "yes" },
-                p.doc
+                if p.whole { format!("{} (the whole table, for every subject)", p.doc) } else { p.doc.clone() }
             ));
         }
         s.push('\n');

@@ -499,10 +499,14 @@ fn plan_node(node: &Node, inputs: &BTreeMap<String, Arc<PortState>>) -> Result<P
             h.str(fh);
         }
     };
+    let whole: BTreeSet<&str> = node.input_decls.iter().filter(|d| d.whole).map(|d| d.name.as_str()).collect();
     let subjects: Option<BTreeSet<String>> = if op.partition() == Partition::PerSubject {
         let mut any = false;
         let mut set = BTreeSet::new();
-        for st in inputs.values() {
+        for (p, st) in inputs {
+            if whole.contains(p.as_str()) {
+                continue;
+            }
             if let Some(d) = &st.digests {
                 any = true;
                 set.extend(d.keys().cloned());
@@ -539,6 +543,7 @@ fn plan_node(node: &Node, inputs: &BTreeMap<String, Arc<PortState>>) -> Result<P
                     for (p, st) in inputs {
                         h.str(p);
                         match &st.digests {
+                            _ if whole.contains(p.as_str()) => h.str(&st.whole_key),
                             Some(d) => match d.get(&s) {
                                 Some(dg) => h.str(dg),
                                 None => h.str("absent"),
@@ -678,8 +683,9 @@ fn compute_node(
         let u0 = Instant::now();
         let mut tables = BTreeMap::new();
         for (port, st) in inputs {
+            let whole = node.input_decls.iter().any(|d| d.whole && &d.name == port);
             let b = match &unit.subject {
-                Some(s) if st.digests.is_some() => st.load_part(cache, s),
+                Some(s) if st.digests.is_some() && !whole => st.load_part(cache, s),
                 _ => st.load(cache),
             }
             .map_err(|e| format!("input `{port}`: {e}"))?;

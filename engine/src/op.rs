@@ -165,17 +165,27 @@ pub struct PortDecl {
     pub doc: String,
     /// Inputs only: whether the port may be left unconnected.
     pub optional: bool,
+    /// Inputs of per-subject ops only: the port is not split by subject; every
+    /// partition sees the whole table (a model, a calibration), and its subjects do not
+    /// add partitions.
+    pub whole: bool,
 }
 
 impl PortDecl {
     /// A required port.
     pub fn new(name: &str, kind: &str, doc: &str) -> PortDecl {
-        PortDecl { name: name.into(), kind: kind.into(), doc: doc.into(), optional: false }
+        PortDecl { name: name.into(), kind: kind.into(), doc: doc.into(), optional: false, whole: false }
     }
 
     /// An input port that may be left unconnected.
     pub fn optional(name: &str, kind: &str, doc: &str) -> PortDecl {
         PortDecl { optional: true, ..PortDecl::new(name, kind, doc) }
+    }
+
+    /// The same port, passed whole to every partition of a per-subject op.
+    pub fn whole(mut self) -> PortDecl {
+        self.whole = true;
+        self
     }
 }
 

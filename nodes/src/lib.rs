@@ -11,6 +11,7 @@ use faceflow_engine::{Op, Registry};
 
 pub mod capture;
 pub mod evaldepth;
+pub mod evaltrack;
 pub mod exec;
 pub mod face;
 pub mod fringe;
@@ -22,16 +23,19 @@ pub mod render;
 pub mod rig;
 pub mod synth;
 pub mod table;
+pub mod track;
 
 /// Every op, in alphabetical order of name. Adding an op is one file plus one line here.
 pub fn all() -> Vec<Arc<dyn Op>> {
     vec![
         Arc::new(learn::op::EmbedLle),
         Arc::new(evaldepth::op::EvalDepth),
+        Arc::new(evaltrack::op::EvalTracking),
         Arc::new(exec::Exec),
         Arc::new(exec::ExecPerSubject),
         Arc::new(face::op::FaceModelOp),
         Arc::new(learn::op::FitGrbf),
+        Arc::new(register::op::FitInitial),
         Arc::new(fringe::op::FringeDecode),
         Arc::new(capture::op::LoadCapture),
         Arc::new(table::load::LoadTable),
@@ -44,6 +48,8 @@ pub fn all() -> Vec<Arc<dyn Op>> {
         Arc::new(table::util::Concat),
         Arc::new(table::util::Scale),
         Arc::new(table::util::Synthetic),
+        Arc::new(track::coarse::TrackCoarse),
+        Arc::new(track::fine::TrackFine),
     ]
 }
 

@@ -2,3 +2,4 @@
 //! function, the constrained Levenberg-Marquardt fit, rigid alignment.
 
 pub mod kernel;
+pub mod op;

@@ -83,12 +83,14 @@ struct Node {
 #[derive(Clone, Debug)]
 pub struct MeshBvh {
     tris: Vec<[V3; 3]>,
+    /// Index of each (reordered) triangle in the caller's face list.
+    ids: Vec<u32>,
     nodes: Vec<Node>,
 }
 
 const LEAF: usize = 4;
 
-fn bounds(tris: &[[V3; 3]]) -> (V3, V3) {
+fn bounds<'a>(tris: impl Iterator<Item = &'a [V3; 3]>) -> (V3, V3) {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     for t in tris {
@@ -116,7 +118,7 @@ impl MeshBvh {
         if let Some(i) = vertices.iter().position(|v| !v.iter().all(|c| c.is_finite())) {
             return Err(EvalError::BadMesh(format!("vertex {i} is not finite")));
         }
-        let mut tris = Vec::with_capacity(faces.len());
+        let mut tris: Vec<([V3; 3], u32)> = Vec::with_capacity(faces.len());
         for (fi, f) in faces.iter().enumerate() {
             let mut t = [[0.0; 3]; 3];
             for (k, &vi) in f.iter().enumerate() {
@@ -124,14 +126,14 @@ impl MeshBvh {
                     EvalError::BadMesh(format!("face {fi} refers to vertex {vi}, mesh has {}", vertices.len()))
                 })?;
             }
-            tris.push(t);
+            tris.push((t, fi as u32));
         }
         let mut nodes = Vec::with_capacity(2 * tris.len() / LEAF + 1);
         nodes.push(Node { lo: [0.0; 3], hi: [0.0; 3], start: 0, count: 0 });
         // Explicit stack of (node index, start, end).
         let mut stack = vec![(0usize, 0usize, tris.len())];
         while let Some((ni, s, e)) = stack.pop() {
-            let (lo, hi) = bounds(&tris[s..e]);
+            let (lo, hi) = bounds(tris[s..e].iter().map(|t| &t.0));
             nodes[ni].lo = lo;
             nodes[ni].hi = hi;
             if e - s <= LEAF {
@@ -141,7 +143,7 @@ impl MeshBvh {
             }
             let mut clo = [f64::INFINITY; 3];
             let mut chi = [f64::NEG_INFINITY; 3];
-            for t in &tris[s..e] {
+            for (t, _) in &tris[s..e] {
                 for k in 0..3 {
                     let c = centroid(t, k);
                     clo[k] = clo[k].min(c);
@@ -150,7 +152,9 @@ impl MeshBvh {
             }
             let axis = (0..3).max_by(|&a, &b| (chi[a] - clo[a]).total_cmp(&(chi[b] - clo[b]))).unwrap_or(0);
             let mid = s + (e - s) / 2;
-            tris[s..e].select_nth_unstable_by(mid - s, |a, b| centroid(a, axis).total_cmp(&centroid(b, axis)));
+            tris[s..e].select_nth_unstable_by(mid - s, |a, b| {
+                centroid(&a.0, axis).total_cmp(&centroid(&b.0, axis)).then(a.1.cmp(&b.1))
+            });
             let left = nodes.len();
             for _ in 0..2 {
                 nodes.push(Node { lo: [0.0; 3], hi: [0.0; 3], start: 0, count: 0 });
@@ -160,7 +164,8 @@ impl MeshBvh {
             stack.push((left, s, mid));
             stack.push((left + 1, mid, e));
         }
-        Ok(MeshBvh { tris, nodes })
+        let (tris, ids) = tris.into_iter().unzip();
+        Ok(MeshBvh { tris, ids, nodes })
     }
 
     fn box_dist2(n: &Node, p: V3) -> f64 {
@@ -180,8 +185,17 @@ impl MeshBvh {
 
     /// Closest point on the mesh to `p` and its squared distance.
     pub fn closest(&self, p: V3) -> (V3, f64) {
+        let (_, q, d2) = self.closest_on_face(p);
+        (q, d2)
+    }
+
+    /// Closest point on the mesh to `p`: the index of its triangle in the face list the
+    /// hierarchy was built from (the lowest index on a tie), the point and its squared
+    /// distance.
+    pub fn closest_on_face(&self, p: V3) -> (usize, V3, f64) {
         let mut best = f64::INFINITY;
         let mut best_q = self.tris[0][0];
+        let mut best_id = self.ids[0];
         let mut stack: Vec<u32> = Vec::with_capacity(64);
         stack.push(0);
         while let Some(ni) = stack.pop() {
@@ -190,13 +204,15 @@ impl MeshBvh {
                 continue;
             }
             if n.count > 0 {
-                for t in &self.tris[n.start as usize..(n.start + n.count) as usize] {
+                let range = n.start as usize..(n.start + n.count) as usize;
+                for (t, &id) in self.tris[range.clone()].iter().zip(&self.ids[range]) {
                     let q = closest_point_on_triangle(p, t[0], t[1], t[2]);
                     let d = sub(p, q);
                     let d2 = dot(d, d);
-                    if d2 < best {
+                    if d2 < best || (d2 == best && id < best_id) {
                         best = d2;
                         best_q = q;
+                        best_id = id;
                     }
                 }
             } else {
@@ -213,11 +229,36 @@ impl MeshBvh {
                 }
             }
         }
-        (best_q, best)
+        (best_id as usize, best_q, best)
     }
 
     /// Distance from `p` to the mesh.
     pub fn distance(&self, p: V3) -> f64 {
         self.closest(p).1.sqrt()
     }
+}
+
+/// Barycentric coordinates of `q` with respect to triangle (a, b, c), for a point in
+/// (or projected onto) the triangle's plane; a degenerate triangle gives the vertex
+/// nearest to `q` weight 1.
+pub fn barycentric(q: V3, a: V3, b: V3, c: V3) -> [f64; 3] {
+    let v0 = sub(b, a);
+    let v1 = sub(c, a);
+    let v2 = sub(q, a);
+    let (d00, d01, d11) = (dot(v0, v0), dot(v0, v1), dot(v1, v1));
+    let (d20, d21) = (dot(v2, v0), dot(v2, v1));
+    let den = d00 * d11 - d01 * d01;
+    if den.abs() <= 1e-18 * (d00 * d11).max(f64::MIN_POSITIVE) || !den.is_finite() {
+        let d = [a, b, c].map(|x| {
+            let e = sub(q, x);
+            dot(e, e)
+        });
+        let k = (0..3).min_by(|&i, &j| d[i].total_cmp(&d[j])).unwrap_or(0);
+        let mut w = [0.0; 3];
+        w[k] = 1.0;
+        return w;
+    }
+    let v = (d11 * d20 - d01 * d21) / den;
+    let w = (d00 * d21 - d01 * d20) / den;
+    [1.0 - v - w, v, w]
 }

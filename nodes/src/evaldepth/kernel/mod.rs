@@ -11,7 +11,7 @@
 use rayon::prelude::*;
 
 mod bvh;
-pub use bvh::{closest_point_on_triangle, MeshBvh};
+pub use bvh::{barycentric, closest_point_on_triangle, MeshBvh};
 
 /// Typed error of the depth evaluation.
 #[derive(Clone, Debug, PartialEq)]

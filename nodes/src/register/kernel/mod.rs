@@ -3,4 +3,5 @@
 pub mod distance;
 pub mod ffd;
 pub mod fit;
+pub mod landmarks;
 pub mod rigid;

@@ -1,0 +1,457 @@
+//! `fit.initial`: the generic model registered to each subject's first decoded frame.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use arrow_array::{ArrayRef, RecordBatch};
+use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Params, Partition, PortDecl, RunCtx};
+
+use super::kernel::distance::RobustLoss;
+use super::kernel::fit::{fit_initial, FitParams, InitialFitParams, LatticeStart};
+use super::kernel::landmarks::{lift_landmarks, LiftParams, PixelPoint};
+use super::kernel::rigid::Similarity;
+use crate::io;
+
+/// The FFD parameters every registration op exposes, with the kernel's defaults.
+pub fn ffd_param_decls(levels: i64, max_iterations: i64) -> Vec<ParamDecl> {
+    vec![
+        ParamDecl::new(
+            "cell_mm",
+            ParamTy::Float { min: Some(1.0), max: None },
+            40.0,
+            "FFD lattice cell size of the first level (mm): a face gets about 5 x 6 x 2 cells, a nearly rigid start",
+        ),
+        ParamDecl::new(
+            "levels",
+            ParamTy::Int { min: Some(1), max: Some(6) },
+            levels,
+            "lattice levels, cells halved per axis from one to the next while above min_cell_mm",
+        ),
+        ParamDecl::new(
+            "min_cell_mm",
+            ParamTy::List(Box::new(ParamTy::Float { min: Some(0.5), max: None })),
+            toml::Value::Array(vec![4.0.into(), 4.0.into(), 25.0.into()]),
+            "smallest cell per axis (x, y, z in the camera frame, mm): depth cells stay coarse since a single-camera scan is 2.5-D",
+        ),
+        ParamDecl::new(
+            "clone_offsets_mm",
+            ParamTy::List(Box::new(ParamTy::Float { min: Some(-20.0), max: Some(20.0) })),
+            toml::Value::Array(vec![(-1.5).into(), 0.0.into(), 1.5.into()]),
+            "offsets along the normals of the surface samples and their clones in the narrow band (the paper's clones in the volumetric embedding)",
+        ),
+        ParamDecl::new(
+            "smoothness",
+            ParamTy::Float { min: Some(0.0), max: None },
+            2.0,
+            "weight of the FFD bending energy (mm^4 per unit volume)",
+        ),
+        ParamDecl::new(
+            "huber_mm",
+            ParamTy::Float { min: Some(0.0), max: None },
+            1.0,
+            "Huber threshold of the robust loss on distance differences (mm); 0 uses plain squares",
+        ),
+        ParamDecl::new(
+            "max_distance_mm",
+            ParamTy::Float { min: Some(0.1), max: None },
+            10.0,
+            "samples farther than this from the scan are trimmed (cost a constant)",
+        ),
+        ParamDecl::new(
+            "max_iterations",
+            ParamTy::Int { min: Some(1), max: Some(1000) },
+            max_iterations,
+            "Levenberg-Marquardt iterations per lattice level",
+        ),
+        ParamDecl::new(
+            "rel_energy_tol",
+            ParamTy::Float { min: Some(0.0), max: None },
+            1e-3,
+            "a level stops when an accepted step lowers the energy by less than this fraction",
+        ),
+        ParamDecl::new(
+            "step_tol_mm",
+            ParamTy::Float { min: Some(0.0), max: None },
+            0.01,
+            "a level stops when no sample moves more than this in a step (mm)",
+        ),
+        ParamDecl::new(
+            "damping",
+            ParamTy::Float { min: Some(0.0), max: None },
+            1e-3,
+            "Levenberg-Marquardt damping relative to the mean diagonal of the normal matrix; larger values also damp motion along the surface, which the distance data cannot see",
+        ),
+        ParamDecl::new(
+            "max_samples_per_cell",
+            ParamTy::Int { min: Some(1), max: None },
+            64,
+            "at most this many surface samples per lattice cell and level (weighted to stand for the rest)",
+        ),
+    ]
+}
+
+/// Builds the kernel's FFD parameters from the op parameters of [`ffd_param_decls`].
+pub fn ffd_params(p: &Params, base: FitParams) -> Result<FitParams, OpError> {
+    let list = |name: &str| -> Result<Vec<f64>, OpError> {
+        let v =
+            p.get(name).and_then(|v| v.as_array()).ok_or_else(|| OpError::new(format!("`{name}` is not an array")))?;
+        v.iter()
+            .map(|x| x.as_float().or_else(|| x.as_integer().map(|i| i as f64)))
+            .collect::<Option<Vec<f64>>>()
+            .ok_or_else(|| OpError::new(format!("`{name}` must hold numbers")))
+    };
+    let min_cell = list("min_cell_mm")?;
+    if min_cell.len() != 3 {
+        return Err(OpError::new(format!("parameter `min_cell_mm` needs 3 numbers (x, y, z), got {}", min_cell.len())));
+    }
+    let offsets = list("clone_offsets_mm")?;
+    if offsets.is_empty() {
+        return Err(OpError::new("parameter `clone_offsets_mm` needs at least one offset"));
+    }
+    let huber = p.f64("huber_mm")?;
+    Ok(FitParams {
+        lattice: LatticeStart::CellSize(p.f64("cell_mm")?),
+        levels: p.usize("levels")?,
+        min_cell_size: [min_cell[0], min_cell[1], min_cell[2]],
+        clone_offsets: offsets,
+        smoothness: p.f64("smoothness")?,
+        loss: if huber > 0.0 { RobustLoss::Huber { k: huber } } else { RobustLoss::Squared },
+        max_distance: p.f64("max_distance_mm")?,
+        max_iterations: p.usize("max_iterations")?,
+        rel_energy_tol: p.f64("rel_energy_tol")?,
+        step_tol: p.f64("step_tol_mm")?,
+        max_samples_per_cell: p.usize("max_samples_per_cell")?,
+        lm_damping: p.f64("damping")?,
+        ..base
+    })
+}
+
+/// A `transform` table: one similarity (model frame -> camera frame) per subject.
+pub fn transform_table(rows: &[(String, Similarity)]) -> RecordBatch {
+    let mut cols: Vec<(String, ArrayRef)> = vec![
+        ("subject".into(), io::strings(rows.iter().map(|r| r.0.as_str()))),
+        ("scale".into(), io::f64s(rows.iter().map(|r| r.1.scale))),
+    ];
+    for i in 0..3 {
+        for j in 0..3 {
+            cols.push((format!("r{i}{j}"), io::f64s(rows.iter().map(|r| r.1.rotation[(i, j)]))));
+        }
+    }
+    for (k, n) in ["tx", "ty", "tz"].iter().enumerate() {
+        cols.push((n.to_string(), io::f64s(rows.iter().map(|r| r.1.translation[k]))));
+    }
+    io::table(cols.iter().map(|(n, a)| (n.as_str(), Arc::clone(a))).collect())
+}
+
+/// Reads a `transform` table: subject -> similarity.
+pub fn read_transforms(batch: &RecordBatch, port: &str) -> Result<BTreeMap<String, Similarity>, OpError> {
+    let subj = io::str_column(batch, port, "subject")?;
+    let scale = io::f64_column(batch, port, "scale")?;
+    let mut r = Vec::new();
+    for i in 0..3 {
+        for j in 0..3 {
+            r.push(io::f64_column(batch, port, &format!("r{i}{j}"))?);
+        }
+    }
+    let t: Vec<Vec<f64>> =
+        ["tx", "ty", "tz"].iter().map(|n| io::f64_column(batch, port, n)).collect::<Result<_, _>>()?;
+    let mut out = BTreeMap::new();
+    for (k, s) in subj.iter().enumerate() {
+        let rot = nalgebra::Matrix3::from_fn(|i, j| r[i * 3 + j][k]);
+        let sim = Similarity {
+            rotation: rot,
+            scale: scale[k],
+            translation: nalgebra::Vector3::new(t[0][k], t[1][k], t[2][k]),
+        };
+        let orth = (rot.transpose() * rot - nalgebra::Matrix3::identity()).abs().max();
+        if !(orth < 1e-6 && rot.determinant() > 0.0 && scale[k] > 0.0 && t.iter().all(|c| c[k].is_finite())) {
+            return Err(OpError::new(format!(
+                "input `{port}`: the transform of subject {s} is not a similarity (rotation not orthonormal, or scale not positive)"
+            )));
+        }
+        out.insert(s.clone(), sim);
+    }
+    Ok(out)
+}
+
+/// One frame of decoded points of one subject: pixels, positions, camera image.
+pub struct ScanFrame {
+    pub frame: u32,
+    pub image: Option<u32>,
+    pub points: Vec<PixelPoint>,
+}
+
+/// Reads a `points` table into frames per subject (frames in increasing order).
+pub fn read_scans(batch: &RecordBatch, port: &str) -> Result<BTreeMap<String, Vec<ScanFrame>>, OpError> {
+    let subj = io::str_column(batch, port, "subject")?;
+    let frame = io::u32_column(batch, port, "frame")?;
+    let u = io::f64_column(batch, port, "u")?;
+    let v = io::f64_column(batch, port, "v")?;
+    let x = io::f64_column(batch, port, "x")?;
+    let y = io::f64_column(batch, port, "y")?;
+    let z = io::f64_column(batch, port, "z")?;
+    let image = io::u32_column(batch, port, "image").ok();
+    let mut map: BTreeMap<String, BTreeMap<u32, ScanFrame>> = BTreeMap::new();
+    for i in 0..subj.len() {
+        let xyz = [x[i], y[i], z[i]];
+        if !xyz.iter().all(|c| c.is_finite()) || !u[i].is_finite() || !v[i].is_finite() {
+            return Err(OpError::new(format!(
+                "input `{port}`: row {i} (subject {}, frame {}) has a non-finite coordinate",
+                subj[i], frame[i]
+            )));
+        }
+        let f = map.entry(subj[i].clone()).or_default().entry(frame[i]).or_insert_with(|| ScanFrame {
+            frame: frame[i],
+            image: image.as_ref().map(|im| im[i]),
+            points: Vec::new(),
+        });
+        f.points.push(PixelPoint { u: u[i], v: v[i], xyz });
+    }
+    Ok(map.into_iter().map(|(s, fr)| (s, fr.into_values().collect())).collect())
+}
+
+/// Appends a UInt32 column `image` (the camera image of each row's frame) to a table.
+pub fn with_image_column(batch: RecordBatch, images: Vec<u32>) -> RecordBatch {
+    let mut cols: Vec<(String, ArrayRef)> =
+        batch.schema().fields().iter().zip(batch.columns()).map(|(f, c)| (f.name().clone(), Arc::clone(c))).collect();
+    cols.push(("image".into(), io::u32s(images)));
+    io::table(cols.iter().map(|(n, a)| (n.as_str(), Arc::clone(a))).collect())
+}
+
+struct FitStats {
+    subject: String,
+    frame: u32,
+    used: u32,
+    skipped: String,
+    icp_iterations: u32,
+    ffd_iterations: u32,
+    inlier_fraction: f64,
+    mean_abs_distance: f64,
+    constraint_residual_max: f64,
+    scale: f64,
+}
+
+/// See [`Op::doc`].
+pub struct FitInitial;
+
+impl Op for FitInitial {
+    fn name(&self) -> &'static str {
+        "fit.initial"
+    }
+    fn doc(&self) -> &'static str {
+        "Registers the generic model's fine level to each subject's first decoded frame (paper §3): the clicked \
+         landmarks are lifted to 3-D on the decoded points (local affine fit around the click), a similarity with scale \
+         from them (Procrustes), rigid trimmed point-to-plane ICP, then the cubic B-spline FFD fit that minimises the \
+         squared difference of the model's and the scan's distance functions over the surface and its clones in a narrow \
+         band, with the FFD bending energy, a robust (Huber, trimmed) loss, coarse-to-fine lattices, and the landmarks \
+         as hard constraints (exact at convergence). Output: each subject's base mesh in correspondence with the generic \
+         model, in the camera frame."
+    }
+    fn version(&self) -> u32 {
+        2
+    }
+    fn params(&self) -> Vec<ParamDecl> {
+        let mut p = vec![
+            ParamDecl::new(
+                "landmark_radius_px",
+                ParamTy::Float { min: Some(1.0), max: Some(50.0) },
+                3.0,
+                "window radius (pixels) of the local fit that lifts a click to 3-D",
+            ),
+            ParamDecl::new(
+                "landmark_min_points",
+                ParamTy::Int { min: Some(3), max: None },
+                6,
+                "fewest decoded points in that window; a click in a hole is skipped (listed in `stats`)",
+            ),
+            ParamDecl::new(
+                "landmark_extrapolation_px",
+                ParamTy::Float { min: Some(0.0), max: Some(10.0) },
+                1.5,
+                "a click just outside the decoded area (a lid margin) is still lifted when a decoded point lies this close (pixels)",
+            ),
+            ParamDecl::new(
+                "exclude_landmarks",
+                ParamTy::List(Box::new(ParamTy::Str)),
+                toml::Value::Array(Vec::new()),
+                "landmark names not to use (e.g. ones clicked badly)",
+            ),
+            ParamDecl::new(
+                "icp_iterations",
+                ParamTy::Int { min: Some(0), max: Some(1000) },
+                30,
+                "rigid ICP iterations after the landmark alignment (0 skips ICP)",
+            ),
+            ParamDecl::new(
+                "icp_trim",
+                ParamTy::Float { min: Some(0.1), max: Some(1.0) },
+                0.9,
+                "fraction of the closest ICP matches kept per iteration",
+            ),
+        ];
+        p.extend(ffd_param_decls(3, 10));
+        p
+    }
+    fn inputs(&self) -> Vec<PortDecl> {
+        vec![
+            PortDecl::new("model", "mesh", "the generic model's fine level (face.model `fine`)").whole(),
+            PortDecl::new("faces", "faces", "its triangles (face.model `fine_faces`)").whole(),
+            PortDecl::new("features", "feature_points", "named feature points (face.model `features`)").whole(),
+            PortDecl::new("points", "points", "decoded points; the first frame of each subject is fitted"),
+            PortDecl::new("landmarks", "landmarks", "feature points clicked on frame 0"),
+        ]
+    }
+    fn outputs(&self) -> Vec<PortDecl> {
+        vec![
+            PortDecl::new("mesh", "mesh", "the fitted base mesh per subject (frame 0, camera frame, mm; column `image` when the points carry it)"),
+            PortDecl::new("transform", "transform", "the rigid part: generic model frame -> camera frame after ICP"),
+            PortDecl::new("stats", "table", "per subject: landmarks used and skipped (with the reason), ICP and FFD iterations, inlier fraction, mean distance, largest constraint residual, scale"),
+        ]
+    }
+    fn partition(&self) -> Partition {
+        Partition::PerSubject
+    }
+    fn check(&self, params: &Params) -> Vec<(String, String)> {
+        let mut out = Vec::new();
+        if let Err(e) = ffd_params(params, FitParams::default()) {
+            out.push(("min_cell_mm".into(), e.to_string()));
+        }
+        out
+    }
+    fn run(&self, ctx: &RunCtx<'_>, inputs: &Inputs) -> Result<Outputs, OpError> {
+        let model = io::read_mesh(inputs.get("model")?, "model")?;
+        let (_, verts) = model
+            .iter()
+            .next()
+            .ok_or_else(|| OpError::new("input `model` is empty (connect face.model's `fine` port)"))?;
+        if model.len() > 1 {
+            return Err(OpError::new(format!(
+                "input `model` holds {} meshes; connect the single generic model (face.model's `fine` port)",
+                model.len()
+            )));
+        }
+        let faces = io::read_faces(inputs.get("faces")?, "faces", Some(verts.len()))?;
+        let feat = inputs.get("features")?;
+        let fnames = io::str_column(feat, "features", "name")?;
+        let fverts = io::u32_column(feat, "features", "vertex")?;
+        let feature: BTreeMap<String, usize> = fnames.into_iter().zip(fverts.into_iter().map(|v| v as usize)).collect();
+        if let Some((n, v)) = feature.iter().find(|(_, v)| **v >= verts.len()) {
+            return Err(OpError::new(format!(
+                "input `features`: feature point {n} is vertex {v}, beyond the model's {} vertices",
+                verts.len()
+            )));
+        }
+        let scans = read_scans(inputs.get("points")?, "points")?;
+        let lm = inputs.get("landmarks")?;
+        let lsubj = io::str_column(lm, "landmarks", "subject")?;
+        let lname = io::str_column(lm, "landmarks", "name")?;
+        let lu = io::f64_column(lm, "landmarks", "u")?;
+        let lv = io::f64_column(lm, "landmarks", "v")?;
+        let exclude: Vec<String> = ctx
+            .params
+            .get("exclude_landmarks")
+            .and_then(|v| v.as_array())
+            .map(|a| a.iter().filter_map(|x| x.as_str().map(String::from)).collect())
+            .unwrap_or_default();
+        let lift = LiftParams {
+            radius_px: ctx.params.f64("landmark_radius_px")?,
+            min_points: ctx.params.usize("landmark_min_points")?,
+            max_extrapolation_px: ctx.params.f64("landmark_extrapolation_px")?,
+            ..LiftParams::default()
+        };
+        let mut ip = InitialFitParams::default();
+        ip.fit = ffd_params(ctx.params, ip.fit)?;
+        ip.icp.max_iterations = ctx.params.usize("icp_iterations")?;
+        ip.icp.trim_fraction = ctx.params.f64("icp_trim")?;
+
+        let mut meshes = Vec::new();
+        let mut transforms = Vec::new();
+        let mut stats: Vec<FitStats> = Vec::new();
+        for (s, frames) in &scans {
+            let first = &frames[0];
+            let mut names = Vec::new();
+            let mut clicks = Vec::new();
+            let mut unknown = Vec::new();
+            for i in 0..lsubj.len() {
+                if &lsubj[i] != s || exclude.contains(&lname[i]) {
+                    continue;
+                }
+                match feature.get(&lname[i]) {
+                    Some(&v) => {
+                        names.push((lname[i].clone(), v));
+                        clicks.push([lu[i], lv[i]]);
+                    }
+                    None => unknown.push(lname[i].clone()),
+                }
+            }
+            if !unknown.is_empty() {
+                return Err(OpError::new(format!(
+                    "input `landmarks`: subject {s}: {} not feature points of the model ({})",
+                    if unknown.len() == 1 { "is" } else { "are" },
+                    unknown.join(", ")
+                )));
+            }
+            let lifted = lift_landmarks(&first.points, &clicks, &lift);
+            let mut constraints = Vec::new();
+            let mut skipped = Vec::new();
+            for ((name, v), r) in names.iter().zip(&lifted) {
+                match r {
+                    Ok(t) => constraints.push((*v, *t)),
+                    Err(e) => skipped.push(format!("{name} ({e})")),
+                }
+            }
+            if constraints.len() < 4 {
+                return Err(OpError::new(format!(
+                    "subject {s}: only {} of {} landmarks could be lifted to 3-D on frame {} (at least 4 needed); skipped: {}",
+                    constraints.len(),
+                    names.len(),
+                    first.frame,
+                    skipped.join("; ")
+                )));
+            }
+            let scan: Vec<[f64; 3]> = first.points.iter().map(|p| p.xyz).collect();
+            let r = fit_initial(verts, &faces, &scan, &constraints, &ip)
+                .map_err(|e| OpError::new(format!("subject {s}, frame {}: {e}", first.frame)))?;
+            ctx.progress((meshes.len() + 1) as f64 / scans.len() as f64);
+            stats.push(FitStats {
+                subject: s.clone(),
+                frame: first.frame,
+                used: constraints.len() as u32,
+                skipped: skipped.join("; "),
+                icp_iterations: r.icp_iterations as u32,
+                ffd_iterations: r.fit.iterations as u32,
+                inlier_fraction: r.fit.inlier_fraction,
+                mean_abs_distance: r.fit.mean_abs_distance,
+                constraint_residual_max: r.fit.constraint_residual_max,
+                scale: r.rigid_transform.scale,
+            });
+            meshes.push((s.clone(), first.frame, first.image, r.fit.vertices));
+            transforms.push((s.clone(), r.rigid_transform));
+        }
+        let frames: Vec<io::MeshFrame<'_>> =
+            meshes.iter().map(|m| io::MeshFrame { subject: &m.0, frame: m.1, vertices: &m.3 }).collect();
+        let mut mesh = io::mesh_table(&frames);
+        if meshes.iter().all(|m| m.2.is_some()) {
+            let images = meshes.iter().flat_map(|m| std::iter::repeat_n(m.2.unwrap_or(0), m.3.len())).collect();
+            mesh = with_image_column(mesh, images);
+        }
+        let st = &stats;
+        let stats_t = io::table(vec![
+            ("subject", io::strings(st.iter().map(|r| r.subject.as_str()))),
+            ("frame", io::u32s(st.iter().map(|r| r.frame))),
+            ("landmarks_used", io::u32s(st.iter().map(|r| r.used))),
+            ("landmarks_skipped", io::strings(st.iter().map(|r| r.skipped.as_str()))),
+            ("icp_iterations", io::u32s(st.iter().map(|r| r.icp_iterations))),
+            ("ffd_iterations", io::u32s(st.iter().map(|r| r.ffd_iterations))),
+            ("inlier_fraction", io::f64s(st.iter().map(|r| r.inlier_fraction))),
+            ("mean_abs_distance_mm", io::f64s(st.iter().map(|r| r.mean_abs_distance))),
+            ("constraint_residual_max_mm", io::f64s(st.iter().map(|r| r.constraint_residual_max))),
+            ("scale", io::f64s(st.iter().map(|r| r.scale))),
+        ]);
+        Ok(Outputs::from([
+            ("mesh".into(), mesh),
+            ("transform".into(), transform_table(&transforms)),
+            ("stats".into(), stats_t),
+        ]))
+    }
+}
