@@ -18,6 +18,7 @@ pub mod fringe;
 pub mod io;
 pub mod kinds;
 pub mod learn;
+pub mod output;
 pub mod register;
 pub mod render;
 pub mod rig;
@@ -33,6 +34,7 @@ pub fn all() -> Vec<Arc<dyn Op>> {
         Arc::new(evaltrack::op::EvalTracking),
         Arc::new(exec::Exec),
         Arc::new(exec::ExecPerSubject),
+        Arc::new(output::op::ExportMesh),
         Arc::new(face::op::FaceModelOp),
         Arc::new(learn::op::FitGrbf),
         Arc::new(register::op::FitInitial),
@@ -41,6 +43,9 @@ pub fn all() -> Vec<Arc<dyn Op>> {
         Arc::new(table::load::LoadTable),
         Arc::new(learn::op::ManifoldUnify),
         Arc::new(learn::op::Normalize),
+        Arc::new(output::op::PlotEmbedding),
+        Arc::new(output::op::PlotStyles),
+        Arc::new(output::op::RenderSheet),
         Arc::new(capture::op::SaveCapture),
         Arc::new(learn::op::StyleSvd),
         Arc::new(synth::capture_op::SynthCapture),

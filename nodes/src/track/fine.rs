@@ -8,8 +8,8 @@ use rayon::prelude::*;
 use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Params, Partition, PortDecl, RunCtx};
 
 use crate::io;
-use crate::register::kernel::distance::{ScanDistance, ScanDistanceParams};
-use crate::register::kernel::fit::{fit, FitParams};
+use crate::register::kernel::distance::ScanDistance;
+use crate::register::kernel::fit::{fit_with_scan, FitParams};
 use crate::register::op::{ffd_param_decls, ffd_params, read_scans, with_image_column};
 
 /// Reads a `stencils` table: one (parent, weight) list per fine vertex, in vertex order.
@@ -56,7 +56,9 @@ pub fn carry(
 pub struct TrackFine;
 
 fn fine_params(p: &Params) -> Result<FitParams, OpError> {
-    ffd_params(p, FitParams::tracking())
+    let mut f = ffd_params(p, FitParams::tracking())?;
+    f.temporal_weight = p.f64("prior_weight")?;
+    Ok(f)
 }
 
 impl Op for TrackFine {
@@ -81,6 +83,12 @@ impl Op for TrackFine {
                 ParamTy::Choice(vec!["coarse", "previous"]),
                 "coarse",
                 "start of each frame's fit: the base mesh moved by the coarse result (frames independent, run in parallel), or the previous frame's fine result moved by the coarse motion since then",
+            ),
+            ParamDecl::new(
+                "prior_weight",
+                ParamTy::Float { min: Some(0.0), max: None },
+                0.1,
+                "weight (1/mm^2) of the prior that keeps the FFD near its start, w |d|^2 / n over the active control displacements: the distance data see motion along the normals only, so without it the fit may slide the surface along itself",
             ),
             ParamDecl::new(
                 "refine",
@@ -205,8 +213,21 @@ impl Op for TrackFine {
                     };
                     return (start, q);
                 }
-                let constraints = project_features(&start, &feature_vertices, scan);
-                match fit(&start, &faces, scan, &constraints, &params) {
+                let sd = match ScanDistance::build(scan, &params.distance) {
+                    Ok(sd) => sd,
+                    Err(e) => {
+                        let q = FrameQuality {
+                            ok: false,
+                            inliers: 0.0,
+                            distance: f64::NAN,
+                            iterations: 0,
+                            note: e.to_string(),
+                        };
+                        return (start, q);
+                    }
+                };
+                let constraints = project_features(&start, &feature_vertices, &sd);
+                match fit_with_scan(&start, &faces, &sd, &constraints, &params) {
                     Ok(r) if r.inlier_fraction >= min_inliers => {
                         let q = FrameQuality {
                             ok: true,
@@ -295,13 +316,7 @@ impl Op for TrackFine {
 /// The feature vertices of `start` moved onto the scan along the scan's local normal
 /// (point-to-plane foot point); features over a hole or the scan's rim, or farther than
 /// 5 mm, are left unconstrained.
-fn project_features(start: &[[f64; 3]], features: &[usize], scan: &[[f64; 3]]) -> Vec<(usize, [f64; 3])> {
-    if features.is_empty() {
-        return Vec::new();
-    }
-    let Ok(sd) = ScanDistance::build(scan, &ScanDistanceParams::default()) else {
-        return Vec::new();
-    };
+fn project_features(start: &[[f64; 3]], features: &[usize], sd: &ScanDistance) -> Vec<(usize, [f64; 3])> {
     let mut out = Vec::new();
     for &v in features {
         let p = start[v];

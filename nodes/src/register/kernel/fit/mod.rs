@@ -62,6 +62,15 @@
 //!
 //! A rejected step is halved (backtracking, no new factorisation) up to
 //! `max_lm_retries` times; the damping adapts between iterations.
+//!
+//! Large levels (at least `solver.pcg_min_unknowns` unknowns) solve the same
+//! constrained step iteratively instead: projected conjugate gradients with
+//! a multigrid preconditioner over coarser lattices (see the `pcg` module).
+//!
+//! Tracking: `fit_with_scan` reuses a scan distance function built by the
+//! caller; `FitParams::initial` starts from a given deformation (e.g. the
+//! previous frame's) and `FitParams::temporal_weight` adds the prior
+//! `w |d - d_init|^2 / n` toward it.
 
 use crate::register::kernel::distance::{DistanceError, RobustLoss, ScanDistance, ScanDistanceParams};
 use crate::register::kernel::ffd::{FfdError, Lattice, PointWeights, Subdivide};
@@ -78,8 +87,10 @@ use rayon::prelude::*;
 use std::fmt;
 
 mod mesh;
+mod pcg;
 pub mod synthetic;
 pub use mesh::vertex_normals;
+pub use pcg::SolverParams;
 
 /// Errors of the registration.
 #[derive(Debug, Clone, PartialEq)]
@@ -195,6 +206,21 @@ pub struct FitParams {
     /// Step halvings allowed per iteration (backtracking) before the level
     /// stops. Default 3.
     pub max_lm_retries: usize,
+    /// Linear solver of the LM steps (direct or iterative per level).
+    pub solver: SolverParams,
+    /// Start from this deformation instead of the identity: a lattice and
+    /// its control displacements (e.g. the previous frame's
+    /// `FitResult::lattice` and `displacements`). The first level then runs
+    /// on this lattice and `lattice` is ignored; each further level halves
+    /// its cells as usual. Default `None`.
+    pub initial: Option<(Lattice, Vec<f64>)>,
+    /// Weight `lambda_t` (1/mm^2 after the normalisation below) of the
+    /// temporal prior `lambda_t * |d - d_init|^2 / n`, the mean squared
+    /// change of the `n` active control displacements with respect to
+    /// `initial` (refined exactly to each level), or to no displacement at all
+    /// without `initial` (the model as given is the prior: a tracker's start).
+    /// Default 0 (off).
+    pub temporal_weight: f64,
 }
 
 impl Default for FitParams {
@@ -217,6 +243,9 @@ impl Default for FitParams {
             step_tol: 1e-2,
             lm_damping: 1e-3,
             max_lm_retries: 3,
+            solver: SolverParams::default(),
+            initial: None,
+            temporal_weight: 0.0,
         }
     }
 }
@@ -230,8 +259,28 @@ impl FitParams {
         Self { levels: 2, max_iterations: 5, max_samples_per_cell: 32, ..Self::default() }
     }
 
+    /// A finer preset: four lattice levels (finest x/y cells about 5 mm),
+    /// for expression detail (nose sides, lips, eyelids). The two finest
+    /// levels use the iterative solver with the default threshold.
+    pub fn detailed() -> Self {
+        Self { levels: 4, ..Self::default() }
+    }
+
     fn validate(&self) -> Result<(), RegisterError> {
         let bad = |s: String| Err(RegisterError::BadParameter(s));
+        self.solver.validate().map_err(RegisterError::BadParameter)?;
+        if !(self.temporal_weight.is_finite() && self.temporal_weight >= 0.0) {
+            return bad(format!("temporal_weight must be >= 0, got {}", self.temporal_weight));
+        }
+        if let Some((lat, d)) = &self.initial {
+            if d.len() != lat.num_params() || d.iter().any(|x| !x.is_finite()) {
+                return bad(format!(
+                    "initial displacements must be {} finite values, got {}",
+                    lat.num_params(),
+                    d.len()
+                ));
+            }
+        }
         match self.lattice {
             LatticeStart::Cells(c) if c.contains(&0) => return bad(format!("lattice cells must be >= 1, got {c:?}")),
             LatticeStart::CellSize(s) if !(s.is_finite() && s > 0.0) => {
@@ -292,8 +341,16 @@ pub struct LevelReport {
     pub factorizations: usize,
     /// Unknowns of the linear system (3 per active control point).
     pub unknowns: usize,
-    /// Stored entries of the Cholesky factor.
+    /// Stored entries of the Cholesky factor (for an iterative level: of
+    /// the factor of its coarsest multigrid level).
     pub factor_nonzeros: usize,
+    /// Whether the level used the iterative solver (projected PCG).
+    pub iterative: bool,
+    /// Total CG iterations of the level (0 for a direct level).
+    pub cg_iterations: usize,
+    /// Unknowns per level of the multigrid hierarchy below an iterative
+    /// level (finest first; empty for a direct level).
+    pub multigrid_unknowns: Vec<usize>,
     /// Energy at the end of the level.
     pub energy: f64,
 }
@@ -342,6 +399,21 @@ pub fn fit(
     params: &FitParams,
 ) -> Result<FitResult, RegisterError> {
     params.validate()?;
+    let scan = ScanDistance::build(scan_points, &params.distance)?;
+    fit_with_scan(model_vertices, model_faces, &scan, constraints, params)
+}
+
+/// [`fit`] against an already built scan distance function (so a tracker
+/// can build it once per frame and reuse it for several fits).
+/// `params.distance` is not used.
+pub fn fit_with_scan(
+    model_vertices: &[[f64; 3]],
+    model_faces: &[[u32; 3]],
+    scan: &ScanDistance,
+    constraints: &[(usize, [f64; 3])],
+    params: &FitParams,
+) -> Result<FitResult, RegisterError> {
+    params.validate()?;
     let normals = vertex_normals(model_vertices, model_faces)?;
     for (i, (v, t)) in constraints.iter().enumerate() {
         if *v >= model_vertices.len() {
@@ -354,8 +426,6 @@ pub fn fit(
             return Err(RegisterError::BadConstraint { index: i, reason: "target is not finite".into() });
         }
     }
-    let scan = ScanDistance::build(scan_points, &params.distance)?;
-
     // Band samples.
     let mut samples = Vec::new();
     for i in (0..model_vertices.len()).step_by(params.sample_stride) {
@@ -393,8 +463,16 @@ pub fn fit(
             c
         }
     };
-    let mut lattice = Lattice::around_points(model_vertices, cells0, pad)?;
-    let mut d = vec![0.0; lattice.num_params()];
+    let (mut lattice, mut d) = match &params.initial {
+        Some((lat, d0)) => (lat.clone(), d0.clone()),
+        None => {
+            let lat = Lattice::around_points(model_vertices, cells0, pad)?;
+            let n = lat.num_params();
+            (lat, vec![0.0; n])
+        }
+    };
+    // The temporal prior's reference, refined along with the lattice.
+    let mut d_ref: Option<Vec<f64>> = (params.temporal_weight > 0.0).then(|| d.clone());
 
     let cons: Vec<(Vector3<f64>, Vector3<f64>)> =
         constraints.iter().map(|(v, t)| (v3(&model_vertices[*v]), v3(t))).collect();
@@ -412,12 +490,24 @@ pub fn fit(
                     Subdivide::Keep
                 }
             });
+            if let Some(r) = &d_ref {
+                d_ref = Some(lattice.refine_axes(r, axes)?.1);
+            }
             let (l2, d2) = lattice.refine_axes(&d, axes)?;
             lattice = l2;
             d = d2;
         }
-        let report =
-            run_level(&lattice, &mut d, &samples, &cons, &scan, params, &mut energy_log, &mut first_step_free)?;
+        let report = run_level(
+            &lattice,
+            &mut d,
+            d_ref.as_deref(),
+            &samples,
+            &cons,
+            scan,
+            params,
+            &mut energy_log,
+            &mut first_step_free,
+        )?;
         total_iters += report.iterations;
         levels.push(report);
     }
@@ -514,7 +604,7 @@ pub fn fit_initial(
     let icp_res = icp(model_vertices, &scan, &landmark, &params.icp)
         .map_err(|e| RegisterError::BadParameter(format!("ICP: {e}")))?;
     let aligned = icp_res.transform.apply_all(model_vertices);
-    let fitted = fit(&aligned, model_faces, scan_points, constraints, &params.fit)?;
+    let fitted = fit_with_scan(&aligned, model_faces, &scan, constraints, &params.fit)?;
     Ok(InitialFitResult {
         landmark_transform: landmark,
         rigid_transform: icp_res.transform,
@@ -546,11 +636,27 @@ struct LevelSystem {
     /// Block pattern (3x3 blocks, lower triangle by blocks): for each cell,
     /// block position of pair (l, m), m >= l, in pair order.
     cell_blocks: Vec<u32>,
-    /// Scalar CSC lower-triangle pattern and its value source.
+    /// Block pattern by columns: block column `a` holds the blocks
+    /// `block_col_ptr[a]..block_col_ptr[a + 1]` (rows `b >= a`, increasing;
+    /// the diagonal block first).
+    block_col_ptr: Vec<usize>,
+    /// Full block-row view for matrix-vector products: row `a` has entries
+    /// `row_ptr[a]..row_ptr[a + 1]`, each a block column, the stored block's
+    /// position and whether the stored block is used transposed.
+    row_ptr: Vec<usize>,
+    row_col: Vec<u32>,
+    row_pos: Vec<u32>,
+    row_transposed: Vec<bool>,
+    /// Block row of each stored block (the columns' rows concatenated).
+    block_row: Vec<u32>,
+    /// Scalar CSC lower-triangle pattern and its value source (only built
+    /// for levels solved by Cholesky).
     col_ptr: Vec<usize>,
     row_idx: Vec<usize>,
     scalar_src: Vec<u32>,
-    symbolic: SymbolicCholesky<usize>,
+    symbolic: Option<SymbolicCholesky<usize>>,
+    /// Scale of the bending term (lambda / V).
+    bend_scale: f64,
     /// Bending matrix of one cell (one component), scaled by lambda / V.
     bend: Vec<f64>,
     /// Constant block values of the bending term.
@@ -559,6 +665,7 @@ struct LevelSystem {
     cons_weights: Vec<PointWeights>,
 }
 
+#[cfg(test)]
 fn build_level(
     lattice: &Lattice,
     samples: &[Sample],
@@ -566,6 +673,36 @@ fn build_level(
     lambda: f64,
     max_per_cell: usize,
 ) -> Result<LevelSystem, RegisterError> {
+    build_level_opts(lattice, samples, cons, lambda, max_per_cell, &LevelOptions::default())
+}
+
+/// Options of [`build_level_opts`] used by the multigrid hierarchy.
+struct LevelOptions<'a> {
+    /// Multiplicity of each input sample (default 1).
+    sample_mult: Option<&'a [f64]>,
+    /// Override of the total multiplicity (the `N` of the energy).
+    total_mult: Option<f64>,
+    /// Override of the bending scale `lambda / V`.
+    bend_scale: Option<f64>,
+    /// Build the scalar pattern and the symbolic Cholesky.
+    symbolic: bool,
+}
+
+impl Default for LevelOptions<'_> {
+    fn default() -> Self {
+        Self { sample_mult: None, total_mult: None, bend_scale: None, symbolic: true }
+    }
+}
+
+fn build_level_opts(
+    lattice: &Lattice,
+    samples: &[Sample],
+    cons: &[(Vector3<f64>, Vector3<f64>)],
+    lambda: f64,
+    max_per_cell: usize,
+    opts: &LevelOptions,
+) -> Result<LevelSystem, RegisterError> {
+    let in_mult = |s: u32| opts.sample_mult.map_or(1.0, |m| m[s as usize]);
     let all_weights: Vec<PointWeights> = samples.par_iter().map(|s| lattice.weights(&s.pos)).collect();
     let weights = &all_weights;
     let cons_weights: Vec<PointWeights> = cons.iter().map(|(x, _)| lattice.weights(x)).collect();
@@ -601,17 +738,22 @@ fn build_level(
         let all = &sorted[start_all[c]..start_all[c + 1]];
         if all.len() <= max_per_cell {
             kept.extend_from_slice(all);
-            mult.extend(std::iter::repeat_n(1.0, all.len()));
+            mult.extend(all.iter().map(|&s| in_mult(s)));
         } else {
-            let f = all.len() as f64 / max_per_cell as f64;
-            for k in 0..max_per_cell {
-                kept.push(all[k * all.len() / max_per_cell]);
-                mult.push(f);
+            // Each kept sample stands for its share of the cell's total
+            // multiplicity.
+            let cell_total: f64 = all.iter().map(|&s| in_mult(s)).sum();
+            let picked: Vec<u32> = (0..max_per_cell).map(|k| all[k * all.len() / max_per_cell]).collect();
+            let picked_total: f64 = picked.iter().map(|&s| in_mult(s)).sum();
+            let f = cell_total / picked_total;
+            for s in picked {
+                kept.push(s);
+                mult.push(f * in_mult(s));
             }
         }
         cell_start.push(kept.len());
     }
-    let total_mult: f64 = mult.iter().sum();
+    let total_mult: f64 = opts.total_mult.unwrap_or_else(|| mult.iter().sum());
     let weights: Vec<PointWeights> = kept.iter().map(|&s| all_weights[s as usize]).collect();
 
     // Active nodes.
@@ -672,6 +814,101 @@ fn build_level(
         }
     }
 
+    let block_row: Vec<u32> = cols.iter().flatten().copied().collect();
+    // Full block-row view: block (b, a), b >= a, at `pos` serves row b
+    // directly and row a (when b != a) transposed.
+    let mut row_count = vec![0usize; na + 1];
+    for a in 0..na {
+        for &b in &cols[a] {
+            row_count[b as usize + 1] += 1;
+            if b as usize != a {
+                row_count[a + 1] += 1;
+            }
+        }
+    }
+    let mut row_ptr = vec![0usize; na + 1];
+    for a in 0..na {
+        row_ptr[a + 1] = row_ptr[a] + row_count[a + 1];
+    }
+    let n_ent = row_ptr[na];
+    let mut row_fill = row_ptr.clone();
+    let mut row_col = vec![0u32; n_ent];
+    let mut row_pos = vec![0u32; n_ent];
+    let mut row_transposed = vec![false; n_ent];
+    for a in 0..na {
+        for (k, &b) in cols[a].iter().enumerate() {
+            let pos = (block_col_ptr[a] + k) as u32;
+            let e = row_fill[b as usize];
+            row_fill[b as usize] += 1;
+            row_col[e] = a as u32;
+            row_pos[e] = pos;
+            if b as usize != a {
+                let e = row_fill[a];
+                row_fill[a] += 1;
+                row_col[e] = b;
+                row_pos[e] = pos;
+                row_transposed[e] = true;
+            }
+        }
+    }
+    drop(cols);
+
+    // Bending term, scaled by lambda / V (V = volume of the active cells).
+    let cell_vol = lattice.spacing[0] * lattice.spacing[1] * lattice.spacing[2];
+    let vol = cell_vol * cells.len().max(1) as f64;
+    let scale = opts.bend_scale.unwrap_or(lambda / vol);
+    let bend: Vec<f64> = lattice.cell_bending_matrix().into_iter().map(|k| k * scale).collect();
+    let mut bend_blocks = vec![0.0; 9 * n_blocks];
+    for ci in 0..cells.len() {
+        let cb = &cell_blocks[ci * 2080..(ci + 1) * 2080];
+        let mut p = 0;
+        for l in 0..64 {
+            for m in l..64 {
+                let pos = cb[p] as usize;
+                p += 1;
+                let k = bend[l * 64 + m];
+                for c in 0..3 {
+                    bend_blocks[9 * pos + 4 * c] += k;
+                }
+            }
+        }
+    }
+    let mut sys = LevelSystem {
+        kept,
+        mult,
+        total_mult,
+        weights,
+        cells,
+        cell_start,
+        active_of,
+        active_nodes,
+        cell_blocks,
+        block_col_ptr,
+        block_row,
+        row_ptr,
+        row_col,
+        row_pos,
+        row_transposed,
+        col_ptr: Vec::new(),
+        row_idx: Vec::new(),
+        scalar_src: Vec::new(),
+        symbolic: None,
+        bend_scale: scale,
+        bend,
+        bend_blocks,
+        cons_weights,
+    };
+    if opts.symbolic {
+        symbolic_for(lattice, &mut sys)?;
+    }
+    Ok(sys)
+}
+
+/// Builds the scalar lower-triangle pattern of a level and its symbolic
+/// Cholesky (geometric nested-dissection order).
+fn symbolic_for(lattice: &Lattice, sys: &mut LevelSystem) -> Result<(), RegisterError> {
+    let na = sys.active_nodes.len();
+    let block_col_ptr = &sys.block_col_ptr;
     // Scalar CSC (lower triangle). Block (b, a) entry (c1, c2) is
     // H[3b + c1, 3a + c2] and lives at block value 9 * pos + 3 * c1 + c2.
     let n = 3 * na;
@@ -680,8 +917,8 @@ fn build_level(
     let mut scalar_src = Vec::new();
     for a in 0..na {
         for c2 in 0..3 {
-            for (k, &b) in cols[a].iter().enumerate() {
-                let pos = block_col_ptr[a] + k;
+            for pos in block_col_ptr[a]..block_col_ptr[a + 1] {
+                let b = sys.block_row[pos];
                 for c1 in 0..3 {
                     if b as usize == a && c1 < c2 {
                         continue;
@@ -696,7 +933,8 @@ fn build_level(
     let sym = SymbolicSparseColMat::new_checked(n, n, col_ptr.clone(), None, row_idx.clone());
     // Fill-reducing order: geometric nested dissection of the lattice.
     let dims = lattice.dims();
-    let coords: Vec<[usize; 3]> = active_nodes
+    let coords: Vec<[usize; 3]> = sys
+        .active_nodes
         .iter()
         .map(|&nd| {
             let nd = nd as usize;
@@ -722,45 +960,11 @@ fn build_level(
         CholeskySymbolicParams::default(),
     )
     .map_err(|e| RegisterError::Solver(format!("symbolic Cholesky: {e:?}")))?;
-
-    // Bending term, scaled by lambda / V (V = volume of the active cells).
-    let cell_vol = lattice.spacing[0] * lattice.spacing[1] * lattice.spacing[2];
-    let vol = cell_vol * cells.len().max(1) as f64;
-    let scale = lambda / vol;
-    let bend: Vec<f64> = lattice.cell_bending_matrix().into_iter().map(|k| k * scale).collect();
-    let mut bend_blocks = vec![0.0; 9 * n_blocks];
-    for ci in 0..cells.len() {
-        let cb = &cell_blocks[ci * 2080..(ci + 1) * 2080];
-        let mut p = 0;
-        for l in 0..64 {
-            for m in l..64 {
-                let pos = cb[p] as usize;
-                p += 1;
-                let k = bend[l * 64 + m];
-                for c in 0..3 {
-                    bend_blocks[9 * pos + 4 * c] += k;
-                }
-            }
-        }
-    }
-    Ok(LevelSystem {
-        kept,
-        mult,
-        total_mult,
-        weights,
-        cells,
-        cell_start,
-        active_of,
-        active_nodes,
-        cell_blocks,
-        col_ptr,
-        row_idx,
-        scalar_src,
-        symbolic,
-        bend,
-        bend_blocks,
-        cons_weights,
-    })
+    sys.col_ptr = col_ptr;
+    sys.row_idx = row_idx;
+    sys.scalar_src = scalar_src;
+    sys.symbolic = Some(symbolic);
+    Ok(())
 }
 
 /// Geometric nested dissection of lattice nodes (indices into `coords`):
@@ -1039,39 +1243,15 @@ fn constrained_step(
     l_values: &mut Vec<f64>,
 ) -> Result<Vec<f64>, RegisterError> {
     let n = 3 * sys.active_nodes.len();
-    let mut vals: Vec<f64> = sys.scalar_src.iter().map(|&s| blocks[s as usize]).collect();
-    // Damping on the diagonal (the first stored entry of each column is its
-    // diagonal: rows are sorted and the diagonal block comes first).
-    for j in 0..n {
-        let k = sys.col_ptr[j];
-        debug_assert_eq!(sys.row_idx[k], j);
-        vals[k] += mu;
-    }
-    let a = SparseColMatRef::new(SymbolicSparseColMatRef::new_checked(n, n, &sys.col_ptr, None, &sys.row_idx), &vals);
-    l_values.resize(sys.symbolic.len_val(), 0.0);
+    factorize_into(sys, blocks, mu, l_values)?;
+    let symbolic = symbolic_of(sys)?;
     let nc = sys.cons_weights.len();
     let ncols = 1 + 3 * nc;
     let par = solver_par();
-    let req = sys
-        .symbolic
-        .factorize_numeric_llt_scratch::<f64>(par, Default::default())
-        .or(sys.symbolic.solve_in_place_scratch::<f64>(ncols, par));
+    let req = symbolic.solve_in_place_scratch::<f64>(ncols, par);
     let mut mem = MemBuffer::try_new(req)
         .map_err(|_| RegisterError::Solver("out of memory for the Cholesky workspace".into()))?;
     let stack = MemStack::new(&mut mem);
-    let llt = sys
-        .symbolic
-        .factorize_numeric_llt::<f64>(
-            l_values,
-            a,
-            Side::Lower,
-            LltRegularization::default(),
-            par,
-            stack,
-            Default::default(),
-        )
-        .map_err(|e| RegisterError::Solver(format!("normal equations not positive definite: {e:?}")))?;
-    let _ = llt;
     // With H = P^T L L^T P: forward-solve X = L^-1 P [-g | A^T] (one column
     // for the gradient, 3 per constraint). Then S = A H^-1 A^T = X_A^T X_A,
     // A z = X_A^T x_g, and the step is P^T L^-T (x_g - X_A mu).
@@ -1088,8 +1268,8 @@ fn constrained_step(
             }
         }
     }
-    let perm_fwd: Option<Vec<usize>> = sys.symbolic.perm().map(|p| p.arrays().0.to_vec());
-    let perm_inv: Option<Vec<usize>> = sys.symbolic.perm().map(|p| p.arrays().1.to_vec());
+    let perm_fwd: Option<Vec<usize>> = symbolic.perm().map(|p| p.arrays().0.to_vec());
+    let perm_inv: Option<Vec<usize>> = symbolic.perm().map(|p| p.arrays().1.to_vec());
     let mut x = vec![0.0; n * ncols];
     for col in 0..ncols {
         let src = &rhs[col * n..(col + 1) * n];
@@ -1146,6 +1326,101 @@ fn constrained_step(
     Ok(step)
 }
 
+fn symbolic_of(sys: &LevelSystem) -> Result<&SymbolicCholesky<usize>, RegisterError> {
+    sys.symbolic.as_ref().ok_or_else(|| RegisterError::Solver("no symbolic factorisation for this level".into()))
+}
+
+/// Numeric Cholesky of `H + mu I` (H from its block values) into `l_values`.
+fn factorize_into(sys: &LevelSystem, blocks: &[f64], mu: f64, l_values: &mut Vec<f64>) -> Result<(), RegisterError> {
+    let symbolic = symbolic_of(sys)?;
+    let n = 3 * sys.active_nodes.len();
+    let mut vals: Vec<f64> = sys.scalar_src.iter().map(|&s| blocks[s as usize]).collect();
+    // Damping on the diagonal (the first stored entry of each column is its
+    // diagonal: rows are sorted and the diagonal block comes first).
+    for j in 0..n {
+        let k = sys.col_ptr[j];
+        debug_assert_eq!(sys.row_idx[k], j);
+        vals[k] += mu;
+    }
+    let a = SparseColMatRef::new(SymbolicSparseColMatRef::new_checked(n, n, &sys.col_ptr, None, &sys.row_idx), &vals);
+    l_values.resize(symbolic.len_val(), 0.0);
+    let par = solver_par();
+    let req = symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default());
+    let mut mem = MemBuffer::try_new(req)
+        .map_err(|_| RegisterError::Solver("out of memory for the Cholesky workspace".into()))?;
+    let stack = MemStack::new(&mut mem);
+    symbolic
+        .factorize_numeric_llt::<f64>(
+            l_values,
+            a,
+            Side::Lower,
+            LltRegularization::default(),
+            par,
+            stack,
+            Default::default(),
+        )
+        .map_err(|e| RegisterError::Solver(format!("normal equations not positive definite: {e:?}")))?;
+    Ok(())
+}
+
+/// Numeric Cholesky of `H + mu I`; returns the factor values.
+fn factorize(sys: &LevelSystem, blocks: &[f64], mu: f64) -> Result<Vec<f64>, RegisterError> {
+    let mut lv = Vec::new();
+    factorize_into(sys, blocks, mu, &mut lv)?;
+    Ok(lv)
+}
+
+/// Solves `(H + mu I) x = b` in place with a factor from `factorize`
+/// (`x` holds `b` on entry). A level without a factorisation leaves `x`
+/// unchanged.
+fn solve_factored(sys: &LevelSystem, l_values: &[f64], x: &mut [f64]) {
+    solve_factored_multi(sys, l_values, x, 1);
+}
+
+/// `solve_factored` for `ncols` right-hand sides stored column-major.
+fn solve_factored_multi(sys: &LevelSystem, l_values: &[f64], x: &mut [f64], ncols: usize) {
+    let Some(symbolic) = sys.symbolic.as_ref() else {
+        return;
+    };
+    let n = 3 * sys.active_nodes.len();
+    if ncols == 0 || x.len() != n * ncols {
+        return;
+    }
+    let par = solver_par();
+    let req = symbolic.solve_in_place_scratch::<f64>(ncols, par);
+    let Ok(mut mem) = MemBuffer::try_new(req) else {
+        return;
+    };
+    let stack = MemStack::new(&mut mem);
+    let mut y = vec![0.0; n * ncols];
+    for c in 0..ncols {
+        let (src, dst) = (&x[c * n..(c + 1) * n], &mut y[c * n..(c + 1) * n]);
+        match symbolic.perm() {
+            Some(p) => {
+                let f = p.arrays().0;
+                for i in 0..n {
+                    dst[i] = src[f[i]];
+                }
+            }
+            None => dst.copy_from_slice(src),
+        }
+    }
+    triangular(sys, l_values, &mut y, n, ncols, Tri::Forward, par, stack);
+    triangular(sys, l_values, &mut y, n, ncols, Tri::Backward, par, stack);
+    for c in 0..ncols {
+        let (src, dst) = (&y[c * n..(c + 1) * n], &mut x[c * n..(c + 1) * n]);
+        match symbolic.perm() {
+            Some(p) => {
+                let inv = p.arrays().1;
+                for i in 0..n {
+                    dst[i] = src[inv[i]];
+                }
+            }
+            None => dst.copy_from_slice(src),
+        }
+    }
+}
+
 /// Parallelism handed to faer: the caller's rayon pool size.
 fn solver_par() -> Par {
     let t = rayon::current_num_threads();
@@ -1178,7 +1453,10 @@ fn triangular(
     use faer::sparse::linalg::cholesky::{simplicial, supernodal, SymbolicCholeskyRaw};
     use faer::sparse::linalg::triangular_solve;
     let xm = MatMut::from_column_major_slice_mut(x, n, ncols);
-    match sys.symbolic.raw() {
+    let Some(symbolic) = sys.symbolic.as_ref() else {
+        return;
+    };
+    match symbolic.raw() {
         SymbolicCholeskyRaw::Supernodal(sn) => {
             let f = supernodal::SupernodalLltRef::<'_, usize, f64>::new(sn, l_values);
             match which {
@@ -1209,10 +1487,27 @@ fn constraint_residual(sys: &LevelSystem, cons: &[(Vector3<f64>, Vector3<f64>)],
     out
 }
 
+/// Temporal prior `w * |d - d_ref|^2 / n` over the active unknowns.
+fn temporal(sys: &LevelSystem, d: &[f64], d_ref: Option<&[f64]>, w: f64) -> f64 {
+    let Some(r) = d_ref else { return 0.0 };
+    if w == 0.0 {
+        return 0.0;
+    }
+    let mut s = 0.0;
+    for &nd in &sys.active_nodes {
+        for c in 0..3 {
+            let i = 3 * nd as usize + c;
+            s += (d[i] - r[i]).powi(2);
+        }
+    }
+    w * s / (3 * sys.active_nodes.len()).max(1) as f64
+}
+
 #[allow(clippy::too_many_arguments)]
 fn run_level(
     lattice: &Lattice,
     d: &mut Vec<f64>,
+    d_ref: Option<&[f64]>,
     samples: &[Sample],
     cons: &[(Vector3<f64>, Vector3<f64>)],
     scan: &ScanDistance,
@@ -1220,24 +1515,85 @@ fn run_level(
     energy_log: &mut Vec<f64>,
     first_step_free: &mut bool,
 ) -> Result<LevelReport, RegisterError> {
-    let sys = build_level(lattice, samples, cons, params.smoothness, params.max_samples_per_cell)?;
+    let mut sys = build_level_opts(
+        lattice,
+        samples,
+        cons,
+        params.smoothness,
+        params.max_samples_per_cell,
+        &LevelOptions { symbolic: false, ..Default::default() },
+    )?;
+    let n = 3 * sys.active_nodes.len();
+    let iterative = n >= params.solver.pcg_min_unknowns;
+    let hierarchy = if iterative {
+        let h = pcg::build_hierarchy(lattice, &sys, samples, cons, params)?;
+        if h.is_empty() {
+            // Nothing coarser to precondition with: solve directly.
+            symbolic_for(lattice, &mut sys)?;
+        }
+        h
+    } else {
+        symbolic_for(lattice, &mut sys)?;
+        Vec::new()
+    };
+    let iterative = iterative && !hierarchy.is_empty();
+    let tw = params.temporal_weight;
+    let t_diag = if d_ref.is_some() { tw / n.max(1) as f64 } else { 0.0 };
+    let energy_of = |ev: &[Eval], mask: &[Eval], dd: &[f64]| {
+        let (e, f) = energy(&sys, lattice, ev, mask, dd, params);
+        (e + temporal(&sys, dd, d_ref, tw), f)
+    };
     let mut evals = evaluate(&sys, samples, d, scan, params);
-    let (mut e_cur, mut e_fixed) = energy(&sys, lattice, &evals, &evals, d, params);
+    let (mut e_cur, mut e_fixed) = energy_of(&evals, &evals, d);
     energy_log.push(e_cur);
     let mut lambda_lm = params.lm_damping;
     let mut iters = 0;
     let mut factorizations = 0;
+    let mut cg_iterations = 0;
     let mut l_values = Vec::new();
+    let mut prev_step: Option<Vec<f64>> = None;
+    let mut lmax_cache = Vec::new();
     'outer: for _ in 0..params.max_iterations {
-        let (blocks, g) = assemble(&sys, lattice, &evals, d, params);
-        let n = 3 * sys.active_nodes.len();
+        let (mut blocks, mut g) = assemble(&sys, lattice, &evals, d, params);
+        if let (Some(r), true) = (d_ref, t_diag > 0.0) {
+            for (a, &nd) in sys.active_nodes.iter().enumerate() {
+                let p = 9 * sys.block_col_ptr[a];
+                for c in 0..3 {
+                    let i = 3 * nd as usize + c;
+                    g[3 * a + c] += t_diag * (d[i] - r[i]);
+                    blocks[p + 4 * c] += t_diag;
+                }
+            }
+        }
         let mut diag_mean = 0.0;
-        for j in 0..n {
-            diag_mean += blocks[sys.scalar_src[sys.col_ptr[j]] as usize];
+        for a in 0..n / 3 {
+            let p = 9 * sys.block_col_ptr[a];
+            for c in 0..3 {
+                diag_mean += blocks[p + 4 * c];
+            }
         }
         diag_mean = (diag_mean / n.max(1) as f64).max(1e-300);
         let cres = constraint_residual(&sys, cons, d);
-        let step = constrained_step(&sys, &blocks, &g, lambda_lm * diag_mean, &cres, &mut l_values)?;
+        let mu = lambda_lm * diag_mean;
+        let step = if iterative {
+            let r = pcg::pcg_step(
+                &sys,
+                &hierarchy,
+                &blocks,
+                &g,
+                mu,
+                &cres,
+                &evals,
+                t_diag,
+                prev_step.as_deref(),
+                &mut lmax_cache,
+                params,
+            )?;
+            cg_iterations += r.iterations;
+            r.step
+        } else {
+            constrained_step(&sys, &blocks, &g, mu, &cres, &mut l_values)?
+        };
         factorizations += 1;
         if step.iter().any(|x| !x.is_finite()) {
             return Err(RegisterError::Solver("the step is not finite".into()));
@@ -1257,7 +1613,7 @@ fn run_level(
             let ev_new = evaluate(&sys, samples, &d_new, scan, params);
             // Largest motion of a band sample caused by the step.
             let max_step = ev_new.iter().zip(evals.iter()).fold(0.0f64, |m, (a, b)| m.max((a.pos - b.pos).norm()));
-            let (e_trial, _) = energy(&sys, lattice, &ev_new, &evals, &d_new, params);
+            let (e_trial, _) = energy_of(&ev_new, &evals, &d_new);
             if e_trial <= e_cur || *first_step_free {
                 let variable = (e_cur - e_fixed).max(1e-300);
                 let rel = (e_cur - e_trial) / variable;
@@ -1265,12 +1621,13 @@ fn run_level(
                 *first_step_free = false;
                 *d = d_new;
                 evals = ev_new;
-                let (e, f) = energy(&sys, lattice, &evals, &evals, d, params);
+                let (e, f) = energy_of(&evals, &evals, d);
                 e_cur = e;
                 e_fixed = f;
                 energy_log.push(e_cur);
                 iters += 1;
                 lambda_lm = if retries == 0 { (lambda_lm / 3.0).max(1e-9) } else { lambda_lm * 2.0 };
+                prev_step = Some(step.iter().map(|x| alpha * x).collect());
                 if !was_free && (rel < params.rel_energy_tol || max_step < params.step_tol) {
                     break 'outer;
                 }
@@ -1289,14 +1646,21 @@ fn run_level(
             }
         }
     }
+    let factor_nonzeros = match hierarchy.last() {
+        Some(c) => c.factor_len(),
+        None => sys.symbolic.as_ref().map_or(0, |s| s.len_val()),
+    };
     Ok(LevelReport {
         cells: lattice.cells,
         active_nodes: sys.active_nodes.len(),
         active_cells: sys.cells.len(),
         iterations: iters,
         factorizations,
-        unknowns: 3 * sys.active_nodes.len(),
-        factor_nonzeros: sys.symbolic.len_val(),
+        unknowns: n,
+        factor_nonzeros,
+        iterative,
+        cg_iterations,
+        multigrid_unknowns: hierarchy.iter().map(|c| c.unknowns()).collect(),
         energy: e_cur,
     })
 }

@@ -40,6 +40,20 @@ pub fn warp(p: &Vector3<f64>) -> Vector3<f64> {
     )
 }
 
+/// [`warp`] plus a fine-scale component of amplitude `detail` (mm) along
+/// the depth axis, with wavelengths of 16-25 mm (the scale of the nose
+/// sides, lips and eyelids), that a 10 mm lattice cannot follow well but a
+/// 5 mm lattice can. `detail = 0` is [`warp`].
+pub fn warp_detailed(p: &Vector3<f64>, detail: f64) -> Vector3<f64> {
+    let w = warp(p);
+    if detail == 0.0 {
+        return w;
+    }
+    let (x, y) = (p[0], p[1]);
+    let f = (x / 2.6 + 0.4).sin() * (y / 3.9).cos() + 0.5 * ((x + y) / 3.2).sin();
+    w + Vector3::new(0.0, 0.0, detail * f / 1.5)
+}
+
 /// Grid mesh of [`shape`] with `nx` x `ny` vertices.
 pub fn model(nx: usize, ny: usize) -> Surface {
     let mut vertices = Vec::with_capacity(nx * ny);
@@ -98,11 +112,14 @@ pub struct ScanSpec {
     pub seed: u64,
     /// Cropping margin (mm): the scan covers the parameter domain shrunk by this.
     pub margin: f64,
+    /// Amplitude (mm) of the fine-scale warp component
+    /// ([`warp_detailed`]). Default 0.
+    pub detail: f64,
 }
 
 impl Default for ScanSpec {
     fn default() -> Self {
-        Self { n: 150, noise: 0.05, hole_radius: 12.0, outlier_fraction: 0.02, seed: 1, margin: 0.0 }
+        Self { n: 150, noise: 0.05, hole_radius: 12.0, outlier_fraction: 0.02, seed: 1, margin: 0.0, detail: 0.0 }
     }
 }
 
@@ -119,7 +136,7 @@ pub fn scan(spec: &ScanSpec) -> Vec<[f64; 3]> {
             if spec.hole_radius > 0.0 && (x - 25.0).powi(2) + (y - 30.0).powi(2) < spec.hole_radius.powi(2) {
                 continue;
             }
-            let p = warp(&shape(x, y));
+            let p = warp_detailed(&shape(x, y), spec.detail);
             pts.push([p[0], p[1], p[2] + spec.noise * rng.normal()]);
         }
     }
@@ -136,12 +153,17 @@ pub fn scan(spec: &ScanSpec) -> Vec<[f64; 3]> {
 
 /// A dense noise-free sampling of the warped surface: the ground truth.
 pub fn truth(n: usize) -> Vec<[f64; 3]> {
+    truth_detailed(n, 0.0)
+}
+
+/// [`truth`] of the warp with fine-scale detail ([`warp_detailed`]).
+pub fn truth_detailed(n: usize, detail: f64) -> Vec<[f64; 3]> {
     let mut pts = Vec::with_capacity(n * n);
     for j in 0..n {
         for i in 0..n {
             let x = -WIDTH / 2.0 + WIDTH * i as f64 / (n - 1) as f64;
             let y = -HEIGHT / 2.0 + HEIGHT * j as f64 / (n - 1) as f64;
-            let p = warp(&shape(x, y));
+            let p = warp_detailed(&shape(x, y), detail);
             pts.push([p[0], p[1], p[2]]);
         }
     }
@@ -152,6 +174,11 @@ pub fn truth(n: usize) -> Vec<[f64; 3]> {
 /// them, away from the border), with their true warped positions: feature
 /// constraints.
 pub fn constraints(surface: &Surface, nx: usize, ny: usize, k: usize) -> Vec<(usize, [f64; 3])> {
+    constraints_detailed(surface, nx, ny, k, 0.0)
+}
+
+/// [`constraints`] with targets on the warp with fine-scale detail.
+pub fn constraints_detailed(surface: &Surface, nx: usize, ny: usize, k: usize, detail: f64) -> Vec<(usize, [f64; 3])> {
     let side = (k as f64).sqrt().ceil() as usize;
     let mut out = Vec::new();
     for b in 0..side {
@@ -163,7 +190,7 @@ pub fn constraints(surface: &Surface, nx: usize, ny: usize, k: usize) -> Vec<(us
             let j = 2 + b * (ny - 5) / (side - 1).max(1);
             let v = i + nx * j;
             let p = surface.vertices[v];
-            let t = warp(&Vector3::new(p[0], p[1], p[2]));
+            let t = warp_detailed(&Vector3::new(p[0], p[1], p[2]), detail);
             out.push((v, [t[0], t[1], t[2]]));
         }
     }

@@ -271,3 +271,176 @@ fn fits_without_constraints() {
     // The logged energies stay finite.
     assert!(r.energy.iter().all(|e| e.is_finite()));
 }
+
+/// The coarse multigrid operator is (for the data term exactly) the
+/// Galerkin product P^T H P of the fine one.
+#[test]
+fn coarse_operator_matches_the_galerkin_product() {
+    let (lat0, samples, sd, params) = plane_setup();
+    let (lat, _) = lat0.refine_axes(&vec![0.0; lat0.num_params()], [Subdivide::Halve; 3]).unwrap();
+    let params = FitParams {
+        max_samples_per_cell: usize::MAX,
+        solver: SolverParams { coarse_max_unknowns: 1, coarse_max_samples_per_cell: usize::MAX, ..Default::default() },
+        ..params
+    };
+    let sys = build_level(&lat, &samples, &[], params.smoothness, usize::MAX).unwrap();
+    let h = pcg::build_hierarchy(&lat, &sys, &samples, &[], &params).unwrap();
+    assert!(!h.is_empty());
+    let d = vec![0.0; lat.num_params()];
+    let ev = evaluate(&sys, &samples, &d, &sd, &params);
+    let (fb, _) = assemble(&sys, &lat, &ev, &d, &params);
+    let cl = &h[0];
+    let cev: Vec<Eval> = cl.sys.kept.iter().map(|&k| ev[k as usize]).collect();
+    let (cb, _) = assemble(&cl.sys, &cl.lattice, &cev, &vec![0.0; cl.lattice.num_params()], &params);
+    let fop = pcg::Op::new(&sys, std::borrow::Cow::Borrowed(&fb), 0.0);
+    let cop = pcg::Op::new(&cl.sys, std::borrow::Cow::Borrowed(&cb), 0.0);
+    let nc = cl.unknowns();
+    let nf = 3 * sys.active_nodes.len();
+    let mut rng = Rng(3);
+    for _ in 0..3 {
+        let vc: Vec<f64> = (0..nc).map(|_| rng.uniform() - 0.5).collect();
+        let vf = cl.prolong(&vc, nf);
+        let mut a = vec![0.0; nf];
+        fop.apply(&vf, &mut a);
+        let qf: f64 = vf.iter().zip(&a).map(|(x, y)| x * y).sum();
+        let mut b = vec![0.0; nc];
+        cop.apply(&vc, &mut b);
+        let qc: f64 = vc.iter().zip(&b).map(|(x, y)| x * y).sum();
+        assert!((qf - qc).abs() < 1e-9 * qc.abs(), "fine {qf} vs coarse {qc}");
+    }
+}
+
+fn iterative(p: FitParams, tol: f64) -> FitParams {
+    FitParams {
+        solver: SolverParams { pcg_min_unknowns: 0, cg_rel_tol: tol, cg_max_iterations: 200, ..Default::default() },
+        ..p
+    }
+}
+
+/// With a tight tolerance the iterative solver finds the same constrained
+/// minimiser as the direct one, and meets the constraints exactly.
+#[test]
+fn iterative_solver_matches_the_direct_solver() {
+    let (model, scan, cons) = problem();
+    let base = FitParams { levels: 1, max_iterations: 4, ..fast_params() };
+    let direct = fit(&model.vertices, &model.faces, &scan, &cons, &base).unwrap();
+    let pcg = fit(&model.vertices, &model.faces, &scan, &cons, &iterative(base.clone(), 1e-5)).unwrap();
+    assert!(pcg.levels.iter().all(|l| l.iterative), "{:?}", pcg.levels);
+    assert!(pcg.levels.iter().all(|l| l.cg_iterations > 0));
+    assert!(pcg.constraint_residual_max < 1e-6, "{}", pcg.constraint_residual_max);
+    let max_diff = direct.vertices.iter().zip(&pcg.vertices).map(|(a, b)| (v3(a) - v3(b)).norm()).fold(0.0, f64::max);
+    // The deformation is 1-3 mm; the two fits (which stop at a relative
+    // energy decrease of 1e-3, so at slightly different points) agree to a
+    // fifth of the scan noise (0.05 mm).
+    assert!(max_diff < 1e-2, "largest vertex difference {max_diff} mm");
+    // The default (loose) tolerance still reaches the same accuracy.
+    let loose = fit(&model.vertices, &model.faces, &scan, &cons, &iterative(fast_params(), 5e-2)).unwrap();
+    let (mean, p99) = truth_error(&loose.vertices);
+    assert!(mean < 0.05 && p99 < 0.3, "mean {mean}, p99 {p99}");
+    assert!(loose.constraint_residual_max < 0.01);
+}
+
+#[test]
+fn iterative_solver_is_bit_identical_across_thread_counts() {
+    let (model, scan, cons) = problem();
+    let params = iterative(FitParams { levels: 2, max_iterations: 2, ..fast_params() }, 1e-2);
+    let run = |t: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build()
+            .unwrap()
+            .install(|| fit(&model.vertices, &model.faces, &scan, &cons, &params).unwrap())
+    };
+    let a = run(1);
+    let b = run(2);
+    let bits = |r: &FitResult| -> Vec<u64> {
+        r.vertices.iter().flatten().chain(r.displacements.iter()).map(|x| x.to_bits()).collect()
+    };
+    assert_eq!(bits(&a), bits(&b));
+}
+
+/// `fit_with_scan` is `fit` with the distance function built outside; a
+/// fit started from a result (`initial`) stays at it, and the temporal
+/// prior holds the deformation at the initial one.
+#[test]
+fn fit_with_scan_initial_and_temporal_prior() {
+    let (model, scan, cons) = problem();
+    let params = fast_params();
+    let a = fit(&model.vertices, &model.faces, &scan, &cons, &params).unwrap();
+    let sd = ScanDistance::build(&scan, &params.distance).unwrap();
+    let b = fit_with_scan(&model.vertices, &model.faces, &sd, &cons, &params).unwrap();
+    assert_eq!(a.vertices, b.vertices);
+    // Restart from the answer on its own lattice.
+    let again = FitParams { levels: 1, initial: Some((a.lattice.clone(), a.displacements.clone())), ..params.clone() };
+    let c = fit_with_scan(&model.vertices, &model.faces, &sd, &cons, &again).unwrap();
+    assert_eq!(c.lattice, a.lattice);
+    let (mean, _) = truth_error(&c.vertices);
+    assert!(mean < 0.05, "{mean}");
+    assert!(c.constraint_residual_max < 0.01);
+    // A strong temporal prior toward a zero deformation keeps the model
+    // close to the start (constraints are still met exactly).
+    let zero = vec![0.0; a.lattice.num_params()];
+    let held = FitParams {
+        levels: 1,
+        initial: Some((a.lattice.clone(), zero.clone())),
+        temporal_weight: 1e6,
+        ..params.clone()
+    };
+    let free = FitParams { temporal_weight: 0.0, ..held.clone() };
+    let h = fit_with_scan(&model.vertices, &model.faces, &sd, &[], &held).unwrap();
+    let f = fit_with_scan(&model.vertices, &model.faces, &sd, &[], &free).unwrap();
+    let norm = |d: &[f64]| d.iter().map(|x| x * x).sum::<f64>().sqrt();
+    assert!(
+        norm(&h.displacements) < 0.05 * norm(&f.displacements),
+        "{} vs {}",
+        norm(&h.displacements),
+        norm(&f.displacements)
+    );
+    // Bad initial data is reported.
+    let bad = FitParams { initial: Some((a.lattice.clone(), vec![0.0; 5])), ..params };
+    assert!(matches!(
+        fit_with_scan(&model.vertices, &model.faces, &sd, &cons, &bad),
+        Err(RegisterError::BadParameter(_))
+    ));
+}
+
+/// One constrained step: projected PCG with a tight tolerance gives the
+/// direct (KKT Schur complement) step.
+#[test]
+fn pcg_step_matches_the_direct_step() {
+    let (lat0, samples, sd, params) = plane_setup();
+    let (lat, _) = lat0.refine_axes(&vec![0.0; lat0.num_params()], [Subdivide::Halve; 3]).unwrap();
+    let cons: Vec<(Vector3<f64>, Vector3<f64>)> = [3usize, 50, 120, 222]
+        .iter()
+        .map(|&i| {
+            let p = samples[i].pos;
+            (p, p + Vector3::new(0.5, -0.3, 1.0))
+        })
+        .collect();
+    let params = iterative(params, 1e-12);
+    let sys = build_level(&lat, &samples, &cons, params.smoothness, usize::MAX).unwrap();
+    let h = pcg::build_hierarchy(&lat, &sys, &samples, &cons, &params).unwrap();
+    assert!(!h.is_empty());
+    let d = vec![0.0; lat.num_params()];
+    let ev = evaluate(&sys, &samples, &d, &sd, &params);
+    let (blocks, g) = assemble(&sys, &lat, &ev, &d, &params);
+    let cres = constraint_residual(&sys, &cons, &d);
+    let mu = 1e-4;
+    let mut lv = Vec::new();
+    let direct = constrained_step(&sys, &blocks, &g, mu, &cres, &mut lv).unwrap();
+    let mut cache = Vec::new();
+    let it = pcg::pcg_step(&sys, &h, &blocks, &g, mu, &cres, &ev, 0.0, None, &mut cache, &params).unwrap();
+    assert!(it.iterations > 0);
+    let scale = direct.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    for (i, (a, b)) in direct.iter().zip(&it.step).enumerate() {
+        assert!((a - b).abs() < 1e-6 * scale, "{i}: {a} vs {b}");
+    }
+    let mut d_new = d.clone();
+    for (a, &node) in sys.active_nodes.iter().enumerate() {
+        for c in 0..3 {
+            d_new[node as usize * 3 + c] += it.step[3 * a + c];
+        }
+    }
+    let after = constraint_residual(&sys, &cons, &d_new);
+    assert!(after.iter().all(|r| r.abs() < 1e-9), "{after:?}");
+}

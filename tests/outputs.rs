@@ -1,0 +1,97 @@
+//! Output sinks end to end: a synthetic mesh sequence exported as PLY, OBJ and glTF
+//! binary (checked by the Khronos glTF validator and read back), rendered into a contact
+//! sheet, and an embedding and style vectors plotted.
+//!
+//! The validator is the npm package gltf-validator in tools/gltf (`.ci/run` installs it
+//! with `npm ci --omit=dev --prefix tools/gltf`); the test fails, with that instruction,
+//! when it is missing: it is never skipped.
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+use faceflow_nodes::output::kernel::export::read_ply;
+
+fn graph(dir: &Path) -> std::path::PathBuf {
+    let root = env!("CARGO_MANIFEST_DIR");
+    common::write(
+        &dir.join("g.toml"),
+        &format!(
+            r#"[nodes.truth]
+op = "synth.truth"
+ict = "{root}/datasets/ict-face-light"
+mediapipe = "{root}/datasets/mediapipe-face"
+frames = 4
+subjects = [{{ name = "s1", identity_seed = 1, styles = ["s1"] }}, {{ name = "s2", identity_seed = 2, styles = ["brows2"] }}]
+
+[nodes.export]
+op = "export.mesh"
+in = {{ mesh = "truth.mesh", faces = "truth.faces" }}
+path = "meshes"
+formats = ["ply", "obj", "glb"]
+
+[nodes.sheet]
+op = "render.sheet"
+in = {{ mesh = "truth.mesh", faces = "truth.faces" }}
+path = "sheet.png"
+columns = 3
+tile_px = 96
+supersample = 1
+title = "truth"
+
+[nodes.gen]
+op = "table.synthetic"
+frames = 30
+
+[nodes.lle]
+op = "embed.lle"
+in = {{ features = "gen.features" }}
+k = 6
+
+[nodes.plot]
+op = "plot.embedding"
+in = {{ embedding = "lle.embedding" }}
+path = "embedding.png"
+"#
+        ),
+    )
+}
+
+#[test]
+fn meshes_sheets_and_plots_are_written_and_the_glb_passes_the_khronos_validator() {
+    let dir = tempfile::tempdir().unwrap();
+    let g = graph(dir.path());
+    let r = common::run(&g, &[], 2);
+    assert!(r.ok(), "{:?}", r.failures);
+    let d = dir.path();
+    // PLY and OBJ per frame, read back with the right sizes.
+    let ply = std::fs::read(d.join("meshes/s1/frame_00003.ply")).unwrap();
+    let mesh = read_ply(&ply[..]).unwrap();
+    assert_eq!(mesh.positions.len(), 9409, "ICT light has 9,409 face-area vertices");
+    assert!(!mesh.triangles.is_empty());
+    let obj = std::fs::read_to_string(d.join("meshes/s2/frame_00000.obj")).unwrap();
+    assert_eq!(obj.lines().filter(|l| l.starts_with("v ")).count(), 9409);
+    // PNGs start with the PNG signature.
+    for f in ["sheet.png", "embedding.png"] {
+        let b = std::fs::read(d.join(f)).unwrap();
+        assert_eq!(&b[..8], b"\x89PNG\r\n\x1a\n", "{f}");
+    }
+    // The glb: the Khronos validator must report no error.
+    let tools = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/gltf");
+    assert!(
+        tools.join("node_modules/gltf-validator").exists(),
+        "the glTF validator is not installed: run `npm ci --omit=dev --prefix tools/gltf` (as .ci/run does)"
+    );
+    for s in ["s1", "s2"] {
+        let glb = d.join(format!("meshes/{s}.glb"));
+        let out = Command::new("node").arg(tools.join("validate_gltf.mjs")).arg(&glb).output().expect("node runs");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "validator failed on {}: {stderr}", glb.display());
+        assert!(stderr.contains(": 0 errors"), "{stderr}");
+        let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(report["issues"]["numErrors"], 0);
+        // One morph target per frame and one animation.
+        assert_eq!(report["info"]["animationCount"], 1, "{}", report["info"]);
+    }
+}
