@@ -338,6 +338,7 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
                                 &manifests,
                                 0,
                                 0,
+                                false,
                             ));
                             let _ = states[i].set(ports);
                             for &d in &dependents[i] {
@@ -656,6 +657,7 @@ fn compute_node(
     }
     let mut manifests = Vec::with_capacity(todo);
     let mut computed_ms = 0;
+    let mut computed_any = false;
     for (ui, unit) in plan.units.iter().enumerate() {
         let who = match &unit.subject {
             Some(s) => format!("{}[{s}]", node.id),
@@ -713,6 +715,7 @@ fn compute_node(
         let ports = check_outputs(node, registry, &who, &outputs)?;
         let ms = u0.elapsed().as_millis() as u64;
         computed_ms += ms;
+        computed_any = true;
         let m = cache
             .store(&unit.key, node.op.name(), &node.id, unit.subject.as_deref(), &ports, ms)
             .map_err(|e| format!("node `{who}`: cannot store result: {e}"))?;
@@ -734,6 +737,7 @@ fn compute_node(
         &manifests,
         t0.elapsed().as_millis() as u64,
         computed_ms,
+        computed_any,
     );
     Ok(NodeDone { ports, record })
 }
@@ -850,7 +854,8 @@ fn run_sink(
             Arc::new(st)
         })
         .collect();
-    let mut record = NodeRecord::finished(node, &plan_keys(plan), &plan.params_hash, &plan.input_keys, &[], ms, ms);
+    let mut record =
+        NodeRecord::finished(node, &plan_keys(plan), &plan.params_hash, &plan.input_keys, &[], ms, ms, true);
     record.rows = outputs.values().map(|b| b.num_rows() as u64).sum();
     Ok(NodeDone { ports, record })
 }

@@ -73,6 +73,7 @@ impl NodeRecord {
         manifests: &[Manifest],
         wall_ms: u64,
         compute_ms: u64,
+        computed: bool,
     ) -> NodeRecord {
         let rows = manifests.iter().flat_map(|m| m.ports.values()).map(|p| p.rows).sum();
         let bytes = manifests.iter().flat_map(|m| m.ports.values()).map(|p| p.bytes).sum();
@@ -96,7 +97,9 @@ impl NodeRecord {
             partitions,
             params_hash: params_hash.to_string(),
             input_keys: input_keys.to_vec(),
-            outcome: if compute_ms > 0 || wall_ms > 0 { Outcome::Computed } else { Outcome::Cached },
+            // Whether this run computed any of it: not a matter of time spent (waiting for
+            // another process's lock on a key takes time, and then reuses its entry).
+            outcome: if computed { Outcome::Computed } else { Outcome::Cached },
             wall_ms,
             compute_ms,
             rows,
@@ -171,16 +174,37 @@ impl RunRecord {
             .chars()
             .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
             .collect();
-        let mut path = dir.join(format!("{stamp}-{safe}.json"));
-        let mut n = 1;
-        while path.exists() {
-            path = dir.join(format!("{stamp}-{safe}-{n}.json"));
-            n += 1;
-        }
-        let tmp = path.with_extension("json.tmp");
+        // Several processes may finish in the same millisecond: the temporary file is
+        // unique to this process, and the final name is claimed with a hard link (which
+        // fails if the name is taken) rather than a rename (which would overwrite).
+        static UNIQUE: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let u = UNIQUE.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let tmp = dir.join(format!(".{stamp}-{safe}.{}-{u}.json.tmp", std::process::id()));
         std::fs::write(&tmp, serde_json::to_vec_pretty(self).map_err(std::io::Error::other)?)?;
-        std::fs::rename(&tmp, &path)?;
-        Ok(path)
+        let mut n = 0;
+        loop {
+            let path = match n {
+                0 => dir.join(format!("{stamp}-{safe}.json")),
+                _ => dir.join(format!("{stamp}-{safe}-{n}.json")),
+            };
+            match std::fs::hard_link(&tmp, &path) {
+                Ok(()) => {
+                    let _ = std::fs::remove_file(&tmp);
+                    return Ok(path);
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => n += 1,
+                // A filesystem without hard links: a plain rename (a race in the same
+                // millisecond may then lose a record).
+                Err(_) if !path.exists() => {
+                    std::fs::rename(&tmp, &path)?;
+                    return Ok(path);
+                }
+                Err(e) => {
+                    let _ = std::fs::remove_file(&tmp);
+                    return Err(e);
+                }
+            }
+        }
     }
 
     /// The most recent record of a graph in a folder.
@@ -209,6 +233,7 @@ impl RunRecord {
     pub fn all(dir: &Path) -> Vec<RunRecord> {
         let Ok(d) = std::fs::read_dir(dir) else { return Vec::new() };
         d.flatten()
+            .filter(|e| e.path().extension().is_some_and(|x| x == "json"))
             .filter_map(|e| std::fs::read(e.path()).ok())
             .filter_map(|t| serde_json::from_slice(&t).ok())
             .collect()
