@@ -987,7 +987,9 @@ fn topo_order(n: usize, edges: &[(usize, usize)], nodes: &[RawNode]) -> Result<V
     if order.len() == n {
         return Ok(order);
     }
-    // Find one cycle among the remaining nodes by walking predecessors.
+    // Find one cycle among the remaining nodes by walking predecessors: every remaining
+    // node has one (its in-degree never reached 0), whereas a node downstream of a
+    // cycle may have no remaining successor (found by tests/fuzz.rs).
     let remaining: BTreeSet<usize> = (0..n).filter(|i| !order.contains(i)).collect();
     let start = *remaining.iter().next().expect("a cycle has nodes");
     let mut path = vec![start];
@@ -997,12 +999,14 @@ fn topo_order(n: usize, edges: &[(usize, usize)], nodes: &[RawNode]) -> Result<V
     loop {
         let next = uniq
             .iter()
-            .find(|(a, b)| *a == cur && remaining.contains(b))
-            .map(|(_, b)| *b)
-            .expect("every remaining node has a remaining successor");
+            .find(|(a, b)| *b == cur && remaining.contains(a))
+            .map(|(a, _)| *a)
+            .expect("every remaining node has a remaining predecessor");
         if let Some(&pos) = seen.get(&next) {
+            // The walk went against the edges: reverse it.
             let mut cyc = path[pos..].to_vec();
             cyc.push(next);
+            cyc.reverse();
             return Err(cyc);
         }
         seen.insert(next, path.len());
