@@ -374,6 +374,10 @@ fn run_graph(graph: &Graph, reg: &Registry, x: &ExecArgs, loud: bool) -> Result<
     let state = default_state_dir(&graph.path);
     let cache_dir = x.cache.clone().unwrap_or_else(|| state.join("cache"));
     let cache = Cache::open(&cache_dir).with_context(|| format!("opening cache {}", cache_dir.display()))?;
+    let cache = match fault_hook()? {
+        Some(h) => cache.with_write_hook(h),
+        None => cache,
+    };
     let runs_dir = state.join("runs");
     let previous = RunRecord::latest(&runs_dir, &graph.name);
     let threads = x.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
@@ -409,6 +413,36 @@ fn run_graph(graph: &Graph, reg: &Registry, x: &ExecArgs, loud: bool) -> Result<
         );
     }
     Ok(report)
+}
+
+/// Fault injection for the reliability tests (docs/reliability.md): with
+/// `FACEFLOW_FAULT_WRITE=kill@N` the process dies at once (abort: no unwinding, no
+/// clean-up, like SIGKILL) just before its N-th cache file write; with `enospc@N` that
+/// write and every later one fail with "No space left on device", as on a full disk.
+fn fault_hook() -> Result<Option<faceflow_engine::cache::WriteHook>> {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    let Ok(spec) = std::env::var("FACEFLOW_FAULT_WRITE") else {
+        return Ok(None);
+    };
+    let bad = || anyhow!("FACEFLOW_FAULT_WRITE=`{spec}`: expected kill@N or enospc@N (N >= 1)");
+    let (what, n) = spec.split_once('@').ok_or_else(bad)?;
+    let n: u64 = n.parse().ok().filter(|&n| n >= 1).ok_or_else(bad)?;
+    let kill = match what {
+        "kill" => true,
+        "enospc" => false,
+        _ => return Err(bad()),
+    };
+    let count = std::sync::Arc::new(AtomicU64::new(0));
+    Ok(Some(std::sync::Arc::new(move |_p: &Path| {
+        let i = count.fetch_add(1, Ordering::SeqCst) + 1;
+        if i < n {
+            Ok(())
+        } else if kill {
+            std::process::abort()
+        } else {
+            Err(std::io::Error::from_raw_os_error(28))
+        }
+    })))
 }
 
 fn print_table(batch: &arrow_array::RecordBatch, rows: usize) -> std::io::Result<()> {
