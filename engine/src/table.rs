@@ -144,19 +144,107 @@ pub fn write_table(path: &Path, batch: &RecordBatch) -> Result<(), String> {
     }
 }
 
+/// The environment variable that sets [`input_memory_limit`], in bytes (a `k`, `M` or
+/// `G` suffix multiplies by 1024, 1024^2, 1024^3).
+pub const MEMORY_LIMIT_VAR: &str = "FACEFLOW_MAX_INPUT_BYTES";
+
+/// The most memory one input file (a table, or a whole capture folder) may need to be
+/// loaded: `FACEFLOW_MAX_INPUT_BYTES` if set, otherwise half of the machine's memory.
+/// Loaders estimate the need from file sizes and headers before allocating anything and
+/// refuse larger inputs with an error instead of running out of memory.
+pub fn input_memory_limit() -> u64 {
+    if let Some(v) = std::env::var(MEMORY_LIMIT_VAR).ok().and_then(|v| parse_bytes(&v)) {
+        return v;
+    }
+    let total_kib = std::fs::read_to_string("/proc/meminfo").ok().and_then(|t| {
+        t.lines().find(|l| l.starts_with("MemTotal:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok())
+    });
+    match total_kib {
+        Some(k) => k.saturating_mul(1024) / 2,
+        None => u64::MAX,
+    }
+}
+
+fn parse_bytes(v: &str) -> Option<u64> {
+    let v = v.trim();
+    let (num, mul) = match v.char_indices().last()? {
+        (i, 'k' | 'K') => (&v[..i], 1u64 << 10),
+        (i, 'm' | 'M') => (&v[..i], 1 << 20),
+        (i, 'g' | 'G') => (&v[..i], 1 << 30),
+        _ => (v, 1),
+    };
+    num.trim().parse::<u64>().ok()?.checked_mul(mul)
+}
+
+/// The error of an input that needs more memory than [`input_memory_limit`] allows.
+pub fn too_large(path: &Path, what: &str, need: u64, limit: u64) -> String {
+    format!(
+        "{}: {what} needs about {} of memory to load, more than the limit of {} \
+         (set {MEMORY_LIMIT_VAR} to raise it, or split the input)",
+        path.display(),
+        human_bytes(need),
+        human_bytes(limit)
+    )
+}
+
+/// A byte count for people: `512 B`, `3.2 KiB`, `1.5 GiB`.
+pub fn human_bytes(n: u64) -> String {
+    const UNITS: [&str; 5] = ["KiB", "MiB", "GiB", "TiB", "PiB"];
+    if n < 1024 {
+        return format!("{n} B");
+    }
+    let mut x = n as f64 / 1024.0;
+    let mut u = 0;
+    while x >= 1024.0 && u + 1 < UNITS.len() {
+        x /= 1024.0;
+        u += 1;
+    }
+    format!("{x:.1} {}", UNITS[u])
+}
+
 /// Reads a whole table from a Parquet, Arrow IPC or CSV file. CSV columns are typed by
 /// `schema` when given (so a declared kind reads exactly), or inferred otherwise.
+/// A table whose estimated size in memory (from the file size, or for Parquet from the
+/// uncompressed sizes in its footer) exceeds [`input_memory_limit`] is refused before
+/// it is read.
 pub fn read_table(path: &Path, schema: Option<SchemaRef>) -> Result<RecordBatch, String> {
+    // The Parquet, IPC and CSV readers panic on some malformed files (found by
+    // tests/fuzz.rs: e.g. a Parquet column chunk with a negative offset); such a file
+    // is reported as damaged, naming it, instead of as a bug in the op.
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| read_table_unguarded(path, schema))).unwrap_or_else(|p| {
+        let why = p
+            .downcast_ref::<String>()
+            .cloned()
+            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_default();
+        Err(format!("{}: the file is damaged or not a valid table file (the reader failed: {why})", path.display()))
+    })
+}
+
+fn read_table_unguarded(path: &Path, schema: Option<SchemaRef>) -> Result<RecordBatch, String> {
     let fmt = Format::of(path)
         .ok_or_else(|| format!("{}: unknown table format (use .parquet, .arrow or .csv)", path.display()))?;
     let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
     let f = File::open(path).map_err(|e| err(&e))?;
+    let size = f.metadata().map_err(|e| err(&e))?.len();
+    let limit = input_memory_limit();
+    // Arrow and CSV: the bytes read plus the decoded columns.
+    if fmt != Format::Parquet && size.saturating_mul(2) > limit {
+        return Err(too_large(path, "the table", size.saturating_mul(2), limit));
+    }
     match fmt {
         Format::Parquet => {
-            let r = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)
-                .map_err(|e| err(&e))?
-                .build()
-                .map_err(|e| err(&e))?;
+            let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| err(&e))?;
+            let need = b
+                .metadata()
+                .row_groups()
+                .iter()
+                .map(|rg| u64::try_from(rg.total_byte_size()).unwrap_or(u64::MAX))
+                .fold(size, u64::saturating_add);
+            if need > limit {
+                return Err(too_large(path, "the table", need, limit));
+            }
+            let r = b.build().map_err(|e| err(&e))?;
             let schema = r.schema();
             let batches: Vec<RecordBatch> = r.collect::<Result<_, _>>().map_err(|e| err(&e))?;
             concat(&schema, &batches).map_err(|e| err(&e))

@@ -113,6 +113,10 @@ pub enum CaptureError {
     /// The capture to be saved is inconsistent.
     #[error("{}: cannot save: {message}", .path.display())]
     Invalid { path: PathBuf, message: String },
+    /// Decoding the capture would need more memory than allowed (estimated from the
+    /// PNG headers before any image is decoded).
+    #[error("{}", faceflow_engine::table::too_large(.path, "the capture", *.need, *.limit))]
+    TooLarge { path: PathBuf, need: u64, limit: u64 },
     /// A file-system error.
     #[error("{}: {message}", .path.display())]
     Io { path: PathBuf, message: String },
@@ -282,11 +286,43 @@ pub fn load_capture(dir: &Path, known_landmark_names: Option<&[&str]>) -> Result
     if names.is_empty() {
         return Err(CaptureError::NoSubjects(dir.to_path_buf()));
     }
+    check_memory(dir, &names)?;
     let subjects = names
         .into_iter()
         .map(|name| load_subject(dir, name, &rig, known_landmark_names))
         .collect::<Result<Vec<_>, _>>()?;
     Ok(Capture { rig, subjects })
+}
+
+/// Refuses a capture whose images and textures, as their PNG headers give their sizes,
+/// would need more memory than `input_memory_limit` (each camera value is held twice,
+/// as decoded and in the capture table; each texture likewise). Headers that cannot be
+/// read are left for the loader to report in order.
+fn check_memory(dir: &Path, names: &[String]) -> Result<(), CaptureError> {
+    let limit = faceflow_engine::table::input_memory_limit();
+    let mut need = 0u64;
+    for name in names {
+        let sdir = dir.join(name);
+        for (prefix, bytes_per_pixel) in [("img_", 4u64), ("texture_", 6)] {
+            for n in numbered_files(&sdir, prefix)? {
+                let p = sdir.join(format!("{prefix}{n:05}.png"));
+                if let Ok((w, h)) = png_size(&p) {
+                    need = need.saturating_add(u64::from(w) * u64::from(h) * bytes_per_pixel);
+                }
+            }
+        }
+    }
+    if need > limit {
+        return Err(CaptureError::TooLarge { path: dir.to_path_buf(), need, limit });
+    }
+    Ok(())
+}
+
+/// Width and height from a PNG's header, without decoding it.
+fn png_size(p: &Path) -> Result<(u32, u32), CaptureError> {
+    let mut reader = image::ImageReader::open(p).map_err(|e| io_err(p, e))?;
+    reader.set_format(image::ImageFormat::Png);
+    reader.into_dimensions().map_err(|e| CaptureError::BadImage { path: p.to_path_buf(), message: e.to_string() })
 }
 
 /// Numbers n of files `<prefix>n.png` in a folder, sorted, with the largest seen.
@@ -333,8 +369,9 @@ fn load_subject(dir: &Path, name: String, rig: &Rig, known: Option<&[&str]>) -> 
     let mut images = Vec::with_capacity(nums.len());
     for i in 0..nums.len() {
         let p = sdir.join(image_file_name(i));
-        let img = read_png(&p)?;
-        let (w, h) = (img.width(), img.height());
+        // The size from the header first: a wrong or absurd size is refused before
+        // anything is decoded.
+        let (w, h) = png_size(&p)?;
         if (w, h) != (rig.camera.width, rig.camera.height) {
             return Err(CaptureError::WrongSize {
                 path: p,
@@ -344,6 +381,7 @@ fn load_subject(dir: &Path, name: String, rig: &Rig, known: Option<&[&str]>) -> 
                 want_h: rig.camera.height,
             });
         }
+        let img = read_png(&p)?;
         let data: Vec<u16> = match img {
             DynamicImage::ImageLuma16(b) => b.into_raw(),
             DynamicImage::ImageLuma8(b) => {
