@@ -64,23 +64,29 @@ impl Op for LoadTable {
     }
     fn run(&self, ctx: &RunCtx<'_>, _inputs: &Inputs) -> Result<Outputs, OpError> {
         let path = ctx.params.path("path")?;
-        let kind_name = ctx.params.str("kind")?;
-        let kind = Self::kind(kind_name);
-        let csv_schema = kind.as_ref().and_then(|k| csv_schema(&path, k));
-        let batch = read_table(&path, csv_schema).map_err(OpError::new)?;
-        let shown = path.display();
-        if batch.num_rows() == 0 && !ctx.params.bool("allow_empty")? {
-            return Err(OpError::new(format!("{shown}: the table has no rows (set allow_empty = true to accept it)")));
-        }
-        if let Some(k) = &kind {
-            k.check(batch.schema_ref())
-                .map_err(|e| OpError::new(format!("{shown}: not a `{kind_name}` table: {e}")))?;
-        }
-        check_values(&batch).map_err(|e| OpError::new(format!("{shown}: {e}")))?;
+        let batch =
+            load_checked(&path, ctx.params.str("kind")?, ctx.params.bool("allow_empty")?).map_err(OpError::new)?;
         let mut out = Outputs::new();
         out.insert("table".into(), batch);
         Ok(out)
     }
+}
+
+/// What `load.table` does: reads a table file and checks it against the kind named
+/// `kind_name` (`table`: any); every error names the file.
+pub fn load_checked(path: &std::path::Path, kind_name: &str, allow_empty: bool) -> Result<RecordBatch, String> {
+    let kind = LoadTable::kind(kind_name);
+    let csv_schema = kind.as_ref().and_then(|k| csv_schema(path, k));
+    let batch = read_table(path, csv_schema)?;
+    let shown = path.display();
+    if batch.num_rows() == 0 && !allow_empty {
+        return Err(format!("{shown}: the table has no rows (set allow_empty = true to accept it)"));
+    }
+    if let Some(k) = &kind {
+        k.check(batch.schema_ref()).map_err(|e| format!("{shown}: not a `{kind_name}` table: {e}"))?;
+    }
+    check_values(&batch).map_err(|e| format!("{shown}: {e}"))?;
+    Ok(batch)
 }
 
 /// For CSV files: the kind's columns with their types, other columns inferred as Float64.
