@@ -1,0 +1,259 @@
+//! The catalogue of bad input (docs/reliability.md): tables, meshes and parameters
+//! that reach an op. Each case runs `faceflow run` on a small graph, as a user would,
+//! and checks the exit code and the message on stderr. Graph-file diagnostics are in
+//! tests/diagnostics.rs (the tests/bad-graphs corpus); capture folders in
+//! nodes/src/capture/kernel/tests.rs, tests/capture.rs and the capture cases here.
+
+mod common;
+
+use std::process::Command;
+use std::sync::Arc;
+
+use arrow_array::{ArrayRef, Float32Array, RecordBatch, StringArray, UInt32Array};
+use common::*;
+
+/// Writes `files` and the graph next to each other, runs it; returns (exit code, stderr).
+fn run_graph(files: &[(&str, &[u8])], graph: &str) -> (i32, String) {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, bytes) in files {
+        let p = dir.path().join(name);
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::write(p, bytes).unwrap();
+    }
+    let g = write(&dir.path().join("g.toml"), graph);
+    let out = Command::new(env!("CARGO_BIN_EXE_faceflow")).arg("run").arg(&g).output().unwrap();
+    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+fn expect_failure(files: &[(&str, &[u8])], graph: &str, message: &str) {
+    let (code, text) = run_graph(files, graph);
+    assert_eq!(code, 1, "exit code; stderr:\n{text}");
+    assert!(text.contains(message), "expected `{message}` in:\n{text}");
+    assert!(!text.contains("internal error"), "an op panicked:\n{text}");
+}
+
+fn load(path: &str, kind: &str) -> String {
+    format!("[nodes.load]\nop = \"load.table\"\npath = \"{path}\"\nkind = \"{kind}\"\n")
+}
+
+fn parquet(batch: &RecordBatch) -> Vec<u8> {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("t.parquet");
+    faceflow_engine::table::write_table(&p, batch).unwrap();
+    std::fs::read(p).unwrap()
+}
+
+/// A mesh row: subject, frame, vertex, x (y and z follow from x).
+type MeshRow<'a> = (&'a str, u32, u32, f32);
+
+fn mesh_batch(rows: &[MeshRow<'_>]) -> RecordBatch {
+    let col =
+        |f: &dyn Fn(&MeshRow<'_>) -> u32| -> ArrayRef { Arc::new(UInt32Array::from_iter_values(rows.iter().map(f))) };
+    RecordBatch::try_from_iter(vec![
+        ("subject", Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.0))) as ArrayRef),
+        ("frame", col(&|r| r.1)),
+        ("vertex", col(&|r| r.2)),
+        ("x", Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.3))) as ArrayRef),
+        ("y", Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.3 * 2.0))) as ArrayRef),
+        ("z", Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.3 + 1.0))) as ArrayRef),
+    ])
+    .unwrap()
+}
+
+// ---------------------------------------------------------------------------------
+// Tables (load.table).
+
+#[test]
+fn table_of_the_wrong_kind() {
+    let feat = std::fs::read("tests/fuzz-corpus/table/features.parquet").unwrap();
+    expect_failure(
+        &[("t.parquet", &feat)],
+        &load("t.parquet", "mesh"),
+        "t.parquet: not a `mesh` table: missing column `vertex` required by kind `mesh`",
+    );
+}
+
+#[test]
+fn table_with_a_missing_column() {
+    expect_failure(
+        &[("t.csv", b"subject,frame,vertex,x,y\ns1,0,0,1,2\n")],
+        &load("t.csv", "mesh"),
+        "t.csv: not a `mesh` table: missing column `z` required by kind `mesh`",
+    );
+}
+
+#[test]
+fn table_with_a_column_of_the_wrong_type() {
+    let b = mesh_batch(&[("s1", 0, 0, 1.0)]);
+    let b = RecordBatch::try_from_iter(b.schema().fields().iter().zip(b.columns()).map(|(f, c)| {
+        let c: ArrayRef = if f.name() == "frame" { Arc::new(StringArray::from(vec!["zero"])) } else { c.clone() };
+        (f.name().clone(), c)
+    }))
+    .unwrap();
+    expect_failure(
+        &[("t.parquet", &parquet(&b))],
+        &load("t.parquet", "mesh"),
+        "t.parquet: not a `mesh` table: column `frame` has type Utf8 but kind `mesh` requires UInt32",
+    );
+    // In a CSV file the kind's types are used to read: the bad value is named.
+    expect_failure(
+        &[("t.csv", b"subject,frame,vertex,x,y,z\ns1,0,0,1,2,3\ns1,one,1,1,2,3\n")],
+        &load("t.csv", "mesh"),
+        "t.csv: Parser error: Error while parsing value 'one' as type 'UInt32' for column 1 at line 2",
+    );
+}
+
+#[test]
+fn empty_table() {
+    expect_failure(
+        &[("t.csv", b"subject,frame,vertex,x,y,z\n")],
+        &load("t.csv", "mesh"),
+        "t.csv: the table has no rows (set allow_empty = true to accept it)",
+    );
+    let (code, text) =
+        run_graph(&[("t.csv", b"subject,frame,vertex,x,y,z\n")], &(load("t.csv", "mesh") + "allow_empty = true\n"));
+    assert_eq!(code, 0, "{text}");
+}
+
+#[test]
+fn nan_and_infinite_values() {
+    for v in ["NaN", "inf", "-inf"] {
+        let csv = format!("subject,frame,vertex,x,y,z\ns1,0,0,1,2,3\ns1,0,1,1,{v},3\n");
+        expect_failure(
+            &[("t.csv", csv.as_bytes())],
+            &load("t.csv", "mesh"),
+            "t.csv: column `y` holds a NaN or infinite value at row 1",
+        );
+    }
+    // In a list column: the row of the list.
+    let b = RecordBatch::try_from_iter(vec![
+        ("subject", Arc::new(StringArray::from(vec!["s1", "s1"])) as ArrayRef),
+        ("frame", Arc::new(UInt32Array::from(vec![0, 1])) as ArrayRef),
+        ("values", faceflow_nodes::io::list_f64(&[vec![1.0, 2.0], vec![3.0, f64::NAN]])),
+    ])
+    .unwrap();
+    expect_failure(
+        &[("t.parquet", &parquet(&b))],
+        &load("t.parquet", "features"),
+        "t.parquet: column `values` holds a NaN or infinite value at row 1",
+    );
+}
+
+#[test]
+fn null_key() {
+    expect_failure(
+        &[("t.csv", b"subject,frame,vertex,x,y,z\ns1,0,0,1,2,3\n,0,1,1,2,3\n")],
+        &load("t.csv", "mesh"),
+        "t.csv: column `subject` is empty at row 1 (key columns may not be null)",
+    );
+}
+
+#[test]
+fn malformed_files() {
+    expect_failure(
+        &[("t.csv", b"subject,frame,vertex,x,y,z\ns1,0,0,1,2\n")],
+        &load("t.csv", "mesh"),
+        "t.csv: Csv error: incorrect number of fields for line 2, expected 6 got 5",
+    );
+    expect_failure(&[("t.parquet", b"not a parquet file at all")], &load("t.parquet", "mesh"), "t.parquet: ");
+    expect_failure(&[("t.arrow", b"ARROW1\0\0garbage")], &load("t.arrow", "mesh"), "t.arrow: ");
+    let (code, text) = run_graph(&[("t.txt", b"x")], &load("t.txt", "table"));
+    assert_eq!(code, 1, "{text}");
+    assert!(text.contains("t.txt: unknown table format (use .parquet, .arrow or .csv)"), "{text}");
+}
+
+// ---------------------------------------------------------------------------------
+// Meshes (normalize, via load.table).
+
+fn normalize_graph() -> String {
+    load("m.parquet", "mesh") + "[nodes.norm]\nop = \"normalize\"\nin = { mesh = \"load.table\" }\n"
+}
+
+#[test]
+fn mesh_with_a_vertex_twice_or_missing() {
+    let b = mesh_batch(&[("s1", 0, 0, 1.0), ("s1", 0, 0, 2.0), ("s1", 1, 0, 1.0), ("s1", 1, 1, 2.0)]);
+    expect_failure(
+        &[("m.parquet", &parquet(&b))],
+        &normalize_graph(),
+        "input `mesh`: subject s1 frame 0 has vertex 0 out of order or twice (vertices must be 0..n, once each)",
+    );
+    let b = mesh_batch(&[("s1", 0, 0, 1.0), ("s1", 0, 2, 2.0)]);
+    expect_failure(&[("m.parquet", &parquet(&b))], &normalize_graph(), "frame 0 has vertex 2 out of order or twice");
+}
+
+#[test]
+fn mesh_frames_with_different_vertex_counts() {
+    let b =
+        mesh_batch(&[("s1", 0, 0, 1.0), ("s1", 0, 1, 2.0), ("s1", 0, 2, 0.5), ("s1", 1, 0, 1.0), ("s1", 1, 1, 2.0)]);
+    expect_failure(
+        &[("m.parquet", &parquet(&b))],
+        &normalize_graph(),
+        "subject s1: frame 1 has 2 vertices, frame 0 has 3",
+    );
+}
+
+// ---------------------------------------------------------------------------------
+// Parameters out of range for the data.
+
+fn features_graph(frames: usize, rest: &str) -> String {
+    format!("[nodes.gen]\nop = \"table.synthetic\"\nsubjects = [\"s1\", \"s2\"]\nframes = {frames}\ndims = 4\n{rest}")
+}
+
+#[test]
+fn k_larger_than_the_sequence() {
+    expect_failure(
+        &[],
+        &features_graph(6, "[nodes.embed]\nop = \"embed.lle\"\nin = { features = \"gen.features\" }\nk = 8\n"),
+        "subject s1: k = 8 neighbours needs more than 8 frames; the sequence has 6",
+    );
+}
+
+#[test]
+fn negative_and_zero_sizes_are_refused_before_running() {
+    let (code, text) = run_graph(&[], &features_graph(0, ""));
+    assert_eq!(code, 2, "{text}");
+    assert!(text.contains("parameter `frames` of node `gen` (op `table.synthetic`): 0 is out of range"), "{text}");
+    let (code, text) = run_graph(
+        &[],
+        &features_graph(10, "[nodes.embed]\nop = \"embed.lle\"\nin = { features = \"gen.features\" }\nk = -3\n"),
+    );
+    assert_eq!(code, 2, "{text}");
+    assert!(text.contains("parameter `k` of node `embed` (op `embed.lle`)"), "{text}");
+}
+
+#[test]
+fn faces_beyond_the_mesh_or_degenerate() {
+    use faceflow_nodes::io::{faces_table, read_faces};
+    let ok = faces_table(&[[0, 1, 2], [1, 2, 3]]);
+    assert_eq!(read_faces(&ok, "faces", Some(4)).unwrap().len(), 2);
+    let beyond = faces_table(&[[0, 1, 2], [1, 2, 4]]);
+    let e = read_faces(&beyond, "faces", Some(4)).unwrap_err().message;
+    assert!(e.contains("input `faces`: triangle 1 = [1, 2, 4] refers to a vertex beyond the mesh's 4 vertices"), "{e}");
+    let degenerate = faces_table(&[[0, 1, 2], [3, 3, 1]]);
+    let e = read_faces(&degenerate, "faces", Some(4)).unwrap_err().message;
+    assert!(e.contains("input `faces`: triangle 1 is degenerate (repeats a vertex)"), "{e}");
+}
+
+#[test]
+fn a_mesh_whose_base_frame_has_zero_size() {
+    let b = mesh_batch(&[("s1", 0, 0, 1.0), ("s1", 0, 1, 1.0), ("s1", 1, 0, 1.0), ("s1", 1, 1, 2.0)]);
+    expect_failure(
+        &[("m.parquet", &parquet(&b))],
+        &normalize_graph(),
+        "subject s1: degenerate input: the base frame (frame 0) has zero size: all its nodes coincide",
+    );
+}
+
+#[test]
+fn a_node_fed_by_a_cycle_is_a_cycle_diagnostic_not_a_crash() {
+    // Found by tests/fuzz.rs: `a` reads from the cycle b -> c -> b, and the cycle search
+    // used to panic on it.
+    let text = std::fs::read_to_string("tests/fuzz-corpus/graph/found-cycle-with-a-tail.toml").unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let g = write(&dir.path().join("g.toml"), &text);
+    let out = Command::new(env!("CARGO_BIN_EXE_faceflow")).arg("check").arg(&g).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("error[cycle]: the nodes form a cycle: b -> c -> b") || err.contains("c -> b -> c"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
