@@ -235,6 +235,44 @@ fn faces_beyond_the_mesh_or_degenerate() {
 }
 
 #[test]
+fn non_manifold_or_inconsistently_oriented_triangles() {
+    use faceflow_nodes::io::check_manifold;
+    // Two triangles sharing edge 1-2 in opposite directions: a manifold patch.
+    assert!(check_manifold(&[[0, 1, 2], [2, 1, 3]], "faces").is_ok());
+    let e = check_manifold(&[[0, 1, 2], [2, 1, 3], [1, 2, 4]], "faces").unwrap_err().message;
+    assert!(e.contains("input `faces`: triangles 0 and 2 run through edge 1-2 in the same direction"), "{e}");
+    // A third triangle on edge 1-2, whichever way round, repeats a direction.
+    let e = check_manifold(&[[0, 1, 2], [2, 1, 3], [4, 2, 1]], "faces").unwrap_err().message;
+    assert!(e.contains("triangles 1 and 2 run through edge 2-1 in the same direction: a non-manifold edge"), "{e}");
+    let e = check_manifold(&[[0, 1, 2], [2, 1, 3], [2, 1, 4]], "faces").unwrap_err().message;
+    assert!(e.contains("triangles 1 and 2 run through edge 2-1 in the same direction"), "{e}");
+}
+
+#[test]
+fn a_generic_model_mesh_of_the_wrong_vertex_count() {
+    use faceflow_nodes::track::fine::carry;
+    // track.fine checks the base mesh against the stencils before carrying anything;
+    // the kernel it feeds assumes matching sizes, so the check is at the op.
+    let stencils = vec![vec![(0u32, 1.0)], vec![(1, 1.0)], vec![(0, 0.5), (1, 0.5)]];
+    let moved = carry(&[[0.0; 3]; 3], &stencils, &[[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]], &[[0.0; 3]; 2]);
+    assert_eq!(moved[2], [0.5, 0.0, 0.0]);
+    let root = env!("CARGO_MANIFEST_DIR");
+    let graph = format!(
+        "[nodes.model]\nop = \"face.model\"\npath = \"{root}/datasets/mediapipe-face\"\n\
+         [nodes.base]\nop = \"load.table\"\npath = \"base.parquet\"\nkind = \"mesh\"\n\
+         [nodes.fine]\nop = \"track.fine\"\nin = {{ base = \"base.table\", coarse = \"model.coarse\", points = \"pts.table\", faces = \"model.fine_faces\", stencils = \"model.stencils\" }}\n\
+         [nodes.pts]\nop = \"load.table\"\npath = \"pts.csv\"\nkind = \"points\"\n"
+    );
+    let base = parquet(&mesh_batch(&[("generic", 0, 0, 1.0), ("generic", 0, 1, 2.0), ("generic", 0, 2, 3.0)]));
+    let pts = b"subject,frame,u,v,x,y,z,quality\ngeneric,0,1,1,0.0,0.0,700.0,0.5\n";
+    expect_failure(
+        &[("base.parquet", &base), ("pts.csv", pts)],
+        &graph,
+        "input `base`: subject generic has 3 vertices, the stencils map onto 6990",
+    );
+}
+
+#[test]
 fn a_mesh_whose_base_frame_has_zero_size() {
     let b = mesh_batch(&[("s1", 0, 0, 1.0), ("s1", 0, 1, 1.0), ("s1", 1, 0, 1.0), ("s1", 1, 1, 2.0)]);
     expect_failure(
@@ -256,4 +294,20 @@ fn a_node_fed_by_a_cycle_is_a_cycle_diagnostic_not_a_crash() {
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(err.contains("error[cycle]: the nodes form a cycle: b -> c -> b") || err.contains("c -> b -> c"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn the_generic_model_passes_the_manifold_check_at_both_levels() {
+    use faceflow_nodes::face::kernel::{build_face_model, FaceModelParams};
+    let d = concat!(env!("CARGO_MANIFEST_DIR"), "/datasets/mediapipe-face");
+    let r = |f: &str| std::fs::read_to_string(format!("{d}/{f}")).unwrap();
+    let m = build_face_model(
+        &r("canonical_face_model.obj"),
+        &r("face_regions.json"),
+        &r("feature_points.json"),
+        &FaceModelParams::default(),
+    )
+    .unwrap();
+    faceflow_nodes::io::check_manifold(&m.coarse.triangles, "coarse_faces").unwrap();
+    faceflow_nodes::io::check_manifold(&m.fine.triangles, "fine_faces").unwrap();
 }

@@ -128,6 +128,28 @@ pub fn read_faces(batch: &RecordBatch, port: &str, n_vertices: Option<usize>) ->
     Ok(tris)
 }
 
+/// Checks that triangles form an oriented 2-manifold (with boundary): every edge is
+/// shared by at most two triangles, and two triangles sharing an edge run through it in
+/// opposite directions. The generic model's triangles must be, for normals, narrow-band
+/// clones and FFD samples to mean anything.
+pub fn check_manifold(tris: &[[u32; 3]], port: &str) -> Result<(), OpError> {
+    // An edge in three or more triangles always has two of them running through it in
+    // the same direction, so one directed-edge map finds non-manifold edges, flipped
+    // triangles and duplicates alike.
+    let mut directed: BTreeMap<(u32, u32), usize> = BTreeMap::new();
+    for (i, t) in tris.iter().enumerate() {
+        for k in 0..3 {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            if let Some(j) = directed.insert((a, b), i) {
+                return Err(OpError::new(format!(
+                    "input `{port}`: triangles {j} and {i} run through edge {a}-{b} in the same direction: a non-manifold edge (shared by more than two triangles), an inconsistent orientation or a duplicate triangle"
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// A mesh sequence: (subject, frame) -> vertex positions, checked to be complete.
 pub type MeshSeq = BTreeMap<(String, u32), Vec<[f64; 3]>>;
 

@@ -331,6 +331,7 @@ impl Op for FitInitial {
             )));
         }
         let faces = io::read_faces(inputs.get("faces")?, "faces", Some(verts.len()))?;
+        io::check_manifold(&faces, "faces")?;
         let feat = inputs.get("features")?;
         let fnames = io::str_column(feat, "features", "name")?;
         let fverts = io::u32_column(feat, "features", "vertex")?;

@@ -141,6 +141,7 @@ impl Op for TrackCoarse {
         let weights = read_region_weights(inputs.get("regions")?, "regions", "coarse")?;
         let nc = weights.len() / REGION_NAMES.len();
         let faces = io::read_faces(inputs.get("faces")?, "faces", Some(nc))?;
+        io::check_manifold(&faces, "faces")?;
         let feat = inputs.get("features")?;
         let features: Vec<(String, u32)> = io::str_column(feat, "features", "name")?
             .into_iter()

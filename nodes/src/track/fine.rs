@@ -156,6 +156,7 @@ impl Op for TrackFine {
         let scans = read_scans(inputs.get("points")?, "points")?;
         let stencils = read_stencils(inputs.get("stencils")?, "stencils")?;
         let faces = io::read_faces(inputs.get("faces")?, "faces", Some(stencils.len()))?;
+        io::check_manifold(&faces, "faces")?;
         let params = fine_params(ctx.params)?;
         let previous = ctx.params.str("init")? == "previous";
         let min_inliers = ctx.params.f64("min_inlier_fraction")?;
