@@ -222,6 +222,28 @@ fn negative_and_zero_sizes_are_refused_before_running() {
 }
 
 #[test]
+fn a_k_range_whose_min_exceeds_its_max_is_refused_before_running() {
+    let (code, text) = run_graph(
+        &[],
+        &features_graph(
+            20,
+            "[nodes.embed]\nop = \"embed.lle\"\nin = { features = \"gen.features\" }\nk = \"auto\"\nk_range = [9, 5]\n",
+        ),
+    );
+    assert_eq!(code, 2, "{text}");
+    assert!(text.contains("k_range") && text.contains("min is larger than max"), "{text}");
+}
+
+#[test]
+fn more_style_components_than_subjects() {
+    let rest = "[nodes.embed]\nop = \"embed.lle\"\nin = { features = \"gen.features\" }\nk = 4\n\
+                [nodes.unified]\nop = \"manifold.unify\"\nin = { embedding = \"embed.embedding\" }\n\
+                [nodes.grbf]\nop = \"fit.grbf\"\nin = { unified = \"unified.unified\", mean = \"unified.mean\", features = \"gen.features\" }\ncentres = 6\n\
+                [nodes.style]\nop = \"style.svd\"\nin = { coefficients = \"grbf.coefficients\" }\ncomponents = 5\n";
+    expect_failure(&[], &features_graph(20, rest), "parameter `components` = 5 is more than the 2 subjects");
+}
+
+#[test]
 fn faces_beyond_the_mesh_or_degenerate() {
     use faceflow_nodes::io::{faces_table, read_faces};
     let ok = faces_table(&[[0, 1, 2], [1, 2, 3]]);

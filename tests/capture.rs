@@ -79,3 +79,25 @@ fn a_broken_capture_is_refused_naming_the_file() {
     let msg = &r.failures[0].1;
     assert!(msg.contains("img_0000") && msg.contains("s2"), "{msg}");
 }
+
+#[test]
+fn a_subject_folder_without_images_is_refused_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = std::path::Path::new("datasets/sample-capture");
+    let dst = dir.path().join("cap");
+    for sub in ["", "s1", "s2"] {
+        std::fs::create_dir_all(dst.join(sub)).unwrap();
+        for e in std::fs::read_dir(src.join(sub)).unwrap().flatten() {
+            // s2 keeps its landmarks and textures, loses every camera image.
+            let name = e.file_name().to_string_lossy().to_string();
+            if e.path().is_file() && !(sub == "s2" && name.starts_with("img_")) {
+                std::fs::copy(e.path(), dst.join(sub).join(e.file_name())).unwrap();
+            }
+        }
+    }
+    let g = write(&dir.path().join("g.toml"), "[nodes.scan]\nop = \"load.capture\"\npath = \"cap\"\n");
+    let r = run(&g, &[], 1);
+    assert_eq!(r.failures.len(), 1);
+    let msg = &r.failures[0].1;
+    assert!(msg.contains("s2: no camera images (img_00000.png ...)"), "{msg}");
+}
