@@ -55,6 +55,14 @@ fn mesh_frames(batch: &arrow_array::RecordBatch, port: &str) -> Result<MeshFrame
     Ok(out)
 }
 
+/// The `mesh` and `faces` inputs, the faces checked against the vertex count.
+fn mesh_and_faces(inputs: &Inputs) -> Result<(MeshFrames, Vec<[u32; 3]>), OpError> {
+    let subjects = mesh_frames(inputs.get("mesh")?, "mesh")?;
+    let nv = subjects.values().next().and_then(|f| f.first()).map(|f| f.1.len());
+    let faces = io::read_faces(inputs.get("faces")?, "faces", nv)?;
+    Ok((subjects, faces))
+}
+
 /// See [`Op::doc`].
 pub struct ExportMesh;
 
@@ -106,9 +114,7 @@ impl Op for ExportMesh {
             .and_then(|v| v.as_array())
             .map(|a| a.iter().filter_map(|x| x.as_str().map(String::from)).collect())
             .unwrap_or_default();
-        let subjects = mesh_frames(inputs.get("mesh")?, "mesh")?;
-        let nv = subjects.values().next().and_then(|f| f.first()).map(|f| f.1.len());
-        let faces = io::read_faces(inputs.get("faces")?, "faces", nv)?;
+        let (subjects, faces) = mesh_and_faces(inputs)?;
         let ply = PlyParams {
             format: if ctx.params.bool("ascii")? { PlyFormat::Ascii } else { PlyFormat::BinaryLittleEndian },
             ..PlyParams::default()
@@ -202,9 +208,7 @@ impl Op for RenderSheet {
     }
     fn run(&self, ctx: &RunCtx<'_>, inputs: &Inputs) -> Result<Outputs, OpError> {
         let path = ctx.params.path("path")?;
-        let subjects = mesh_frames(inputs.get("mesh")?, "mesh")?;
-        let nv = subjects.values().next().and_then(|f| f.first()).map(|f| f.1.len());
-        let faces = io::read_faces(inputs.get("faces")?, "faces", nv)?;
+        let (subjects, faces) = mesh_and_faces(inputs)?;
         let chosen: Vec<u32> = ctx
             .params
             .get("frames")

@@ -106,22 +106,7 @@ pub fn param_index(name: &str) -> Option<usize> {
 }
 
 /// Region names the rig needs (the model's `region_names`).
-pub const REQUIRED_REGIONS: [&str; 14] = [
-    "lips_upper",
-    "lips_lower",
-    "mouth_corner_L",
-    "mouth_corner_R",
-    "cheek_L",
-    "cheek_R",
-    "jaw",
-    "chin",
-    "nose",
-    "eye_L",
-    "eye_R",
-    "brow_L",
-    "brow_R",
-    "forehead",
-];
+pub const REQUIRED_REGIONS: [&str; 14] = crate::face::kernel::REGION_NAMES;
 
 /// Feature points the rig needs.
 pub const REQUIRED_FEATURES: [&str; 18] = [
