@@ -320,16 +320,9 @@ fn a_node_fed_by_a_cycle_is_a_cycle_diagnostic_not_a_crash() {
 
 #[test]
 fn the_generic_model_passes_the_manifold_check_at_both_levels() {
-    use faceflow_nodes::face::kernel::{build_face_model, FaceModelParams};
-    let d = concat!(env!("CARGO_MANIFEST_DIR"), "/datasets/mediapipe-face");
-    let r = |f: &str| std::fs::read_to_string(format!("{d}/{f}")).unwrap();
-    let m = build_face_model(
-        &r("canonical_face_model.obj"),
-        &r("face_regions.json"),
-        &r("feature_points.json"),
-        &FaceModelParams::default(),
-    )
-    .unwrap();
+    use faceflow_nodes::face::kernel::FaceModelParams;
+    let d = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/mediapipe-face");
+    let m = faceflow_nodes::face::op::load_model(&d, &FaceModelParams::default()).unwrap();
     faceflow_nodes::io::check_manifold(&m.coarse.triangles, "coarse_faces").unwrap();
     faceflow_nodes::io::check_manifold(&m.fine.triangles, "fine_faces").unwrap();
 }

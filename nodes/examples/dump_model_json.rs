@@ -1,7 +1,8 @@
 //! Writes the generic face model's coarse and fine levels as JSON (positions, triangles,
 //! regions, soft region weights, boundary loops, feature points), for scripts and for
 //! kernels developed outside the crate. Usage: `dump_model_json OUT_DIR`.
-use faceflow_nodes::face::kernel::{build_face_model, FaceModelParams, Level, REGION_NAMES};
+use faceflow_nodes::face::kernel::{FaceModelParams, Level, REGION_NAMES};
+use faceflow_nodes::face::op::load_model;
 use serde_json::json;
 
 fn level(l: &Level) -> serde_json::Value {
@@ -16,15 +17,7 @@ fn level(l: &Level) -> serde_json::Value {
 
 fn main() {
     let out = std::path::PathBuf::from(std::env::args().nth(1).unwrap_or_else(|| "/tmp".into()));
-    let d = "datasets/mediapipe-face";
-    let r = |f: &str| std::fs::read_to_string(format!("{d}/{f}")).expect("read");
-    let m = build_face_model(
-        &r("canonical_face_model.obj"),
-        &r("face_regions.json"),
-        &r("feature_points.json"),
-        &FaceModelParams::default(),
-    )
-    .expect("model");
+    let m = load_model(std::path::Path::new("datasets/mediapipe-face"), &FaceModelParams::default()).expect("model");
     let doc = json!({
         "frame": "ICT object frame, mm: +X subject left, +Y up, +Z toward the camera",
         "region_names": REGION_NAMES,

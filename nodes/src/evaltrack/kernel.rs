@@ -27,6 +27,15 @@ pub struct Anchor {
     pub evaluated: bool,
 }
 
+impl Anchor {
+    /// The anchored point on a truth mesh of the same topology (any frame).
+    pub fn point(&self, truth: &[[f64; 3]], faces: &[[u32; 3]]) -> [f64; 3] {
+        let t = faces[self.triangle as usize].map(|k| truth[k as usize]);
+        let w = self.bary;
+        [0, 1, 2].map(|c| w[0] * t[0][c] + w[1] * t[1][c] + w[2] * t[2][c])
+    }
+}
+
 /// Parameters of [`anchor`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct AnchorParams {
@@ -120,9 +129,7 @@ pub fn restrict_to_observed(
             if !a.evaluated {
                 return false;
             }
-            let t = faces[a.triangle as usize].map(|k| truth[k as usize]);
-            let w = a.bary;
-            let q = [0, 1, 2].map(|c| w[0] * t[0][c] + w[1] * t[1][c] + w[2] * t[2][c]);
+            let q = a.point(truth, faces);
             tree.query(&q).nearest_one::<kiddo::SquaredEuclidean<f64>>().execute().distance > r2
         })
         .collect();
@@ -177,10 +184,7 @@ pub fn frame_errors(
     let pairs: Vec<(f64, f64)> = idx
         .par_iter()
         .map(|&i| {
-            let a = &anchors[i];
-            let t = faces[a.triangle as usize].map(|k| truth[k as usize]);
-            let w = a.bary;
-            let q = [0, 1, 2].map(|c| w[0] * t[0][c] + w[1] * t[1][c] + w[2] * t[2][c]);
+            let q = anchors[i].point(truth, faces);
             let p = tracked[i];
             (norm(sub(p, q)), bvh.distance(p))
         })

@@ -210,12 +210,26 @@ pub fn read_scans(batch: &RecordBatch, port: &str) -> Result<BTreeMap<String, Ve
     Ok(map.into_iter().map(|(s, fr)| (s, fr.into_values().collect())).collect())
 }
 
-/// Appends a UInt32 column `image` (the camera image of each row's frame) to a table.
-pub fn with_image_column(batch: RecordBatch, images: Vec<u32>) -> RecordBatch {
+/// A `mesh` table of tracked frames, with a UInt32 column `image` (the camera image of
+/// each frame's decoding window) when every frame knows it.
+pub fn tracked_mesh_table(frames: &[io::MeshFrame<'_>], images: &[Option<u32>]) -> RecordBatch {
+    let batch = io::mesh_table(frames);
+    if images.len() != frames.len() || images.iter().any(|i| i.is_none()) {
+        return batch;
+    }
+    let per_row = frames.iter().zip(images).flat_map(|(f, i)| std::iter::repeat_n(i.unwrap_or(0), f.vertices.len()));
     let mut cols: Vec<(String, ArrayRef)> =
         batch.schema().fields().iter().zip(batch.columns()).map(|(f, c)| (f.name().clone(), Arc::clone(c))).collect();
-    cols.push(("image".into(), io::u32s(images)));
+    cols.push(("image".into(), io::u32s(per_row)));
     io::table(cols.iter().map(|(n, a)| (n.as_str(), Arc::clone(a))).collect())
+}
+
+/// The first mesh of `subject` in a sequence (a subject's base mesh), or an error naming the port.
+pub fn subject_mesh<'a>(seq: &'a io::MeshSeq, subject: &str, port: &str) -> Result<&'a Vec<[f64; 3]>, OpError> {
+    seq.iter()
+        .find(|((s, _), _)| s == subject)
+        .map(|(_, v)| v)
+        .ok_or_else(|| OpError::new(format!("input `{port}` has no mesh for subject {subject}")))
 }
 
 struct FitStats {
@@ -431,11 +445,8 @@ impl Op for FitInitial {
         }
         let frames: Vec<io::MeshFrame<'_>> =
             meshes.iter().map(|m| io::MeshFrame { subject: &m.0, frame: m.1, vertices: &m.3 }).collect();
-        let mut mesh = io::mesh_table(&frames);
-        if meshes.iter().all(|m| m.2.is_some()) {
-            let images = meshes.iter().flat_map(|m| std::iter::repeat_n(m.2.unwrap_or(0), m.3.len())).collect();
-            mesh = with_image_column(mesh, images);
-        }
+        let images: Vec<Option<u32>> = meshes.iter().map(|m| m.2).collect();
+        let mesh = tracked_mesh_table(&frames, &images);
         let st = &stats;
         let stats_t = io::table(vec![
             ("subject", io::strings(st.iter().map(|r| r.subject.as_str()))),

@@ -12,7 +12,7 @@ use crate::face::kernel::REGION_NAMES;
 use crate::io;
 use crate::register::kernel::distance::{ScanDistance, ScanDistanceParams};
 use crate::register::kernel::rigid::Similarity;
-use crate::register::op::{read_scans, read_transforms, with_image_column};
+use crate::register::op::{read_scans, read_transforms, subject_mesh, tracked_mesh_table};
 
 /// See [`Op::doc`].
 pub struct TrackCoarse;
@@ -156,11 +156,7 @@ impl Op for TrackCoarse {
         let region_names: Vec<String> = REGION_NAMES.iter().map(|s| s.to_string()).collect();
         let mut rows: Vec<(String, u32, Option<u32>, FrameResult)> = Vec::new();
         for (s, frames) in &scans {
-            let b = base
-                .iter()
-                .find(|((bs, _), _)| bs == s)
-                .map(|(_, v)| v)
-                .ok_or_else(|| OpError::new(format!("input `base` has no mesh for subject {s}")))?;
+            let b = subject_mesh(&base, s, "base")?;
             if b.len() < nc {
                 return Err(OpError::new(format!(
                     "input `base`: subject {s} has {} vertices, fewer than the coarse level's {nc}",
@@ -213,11 +209,8 @@ impl Op for TrackCoarse {
         }
         let mf: Vec<io::MeshFrame<'_>> =
             rows.iter().map(|r| io::MeshFrame { subject: &r.0, frame: r.1, vertices: &r.3.vertices }).collect();
-        let mut mesh = io::mesh_table(&mf);
-        if rows.iter().all(|r| r.2.is_some()) {
-            let images = rows.iter().flat_map(|r| std::iter::repeat_n(r.2.unwrap_or(0), r.3.vertices.len())).collect();
-            mesh = with_image_column(mesh, images);
-        }
+        let images: Vec<Option<u32>> = rows.iter().map(|r| r.2).collect();
+        let mesh = tracked_mesh_table(&mf, &images);
         let mut cols: Vec<(String, arrow_array::ArrayRef)> = vec![
             ("subject".into(), io::strings(rows.iter().map(|r| r.0.as_str()))),
             ("frame".into(), io::u32s(rows.iter().map(|r| r.1))),

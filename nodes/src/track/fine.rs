@@ -10,7 +10,7 @@ use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Params, 
 use crate::io;
 use crate::register::kernel::distance::ScanDistance;
 use crate::register::kernel::fit::{fit_with_scan, FitParams};
-use crate::register::op::{ffd_param_decls, ffd_params, read_scans, with_image_column};
+use crate::register::op::{ffd_param_decls, ffd_params, read_scans, subject_mesh, tracked_mesh_table};
 
 /// Reads a `stencils` table: one (parent, weight) list per fine vertex, in vertex order.
 pub fn read_stencils(batch: &arrow_array::RecordBatch, port: &str) -> Result<Vec<Vec<(u32, f64)>>, OpError> {
@@ -175,11 +175,7 @@ impl Op for TrackFine {
         let subjects: Vec<&String> = scans.keys().collect();
         for s in subjects {
             let frames = &scans[s];
-            let b = base
-                .iter()
-                .find(|((bs, _), _)| bs == s)
-                .map(|(_, v)| v)
-                .ok_or_else(|| OpError::new(format!("input `base` has no mesh for subject {s}")))?;
+            let b = subject_mesh(&base, s, "base")?;
             if b.len() != stencils.len() {
                 return Err(OpError::new(format!(
                     "input `base`: subject {s} has {} vertices, the stencils map onto {}",
@@ -205,60 +201,32 @@ impl Op for TrackFine {
             }
             let fit_frame = |start: Vec<[f64; 3]>, scan: &[[f64; 3]]| -> (Vec<[f64; 3]>, FrameQuality) {
                 if !refine {
-                    let q = FrameQuality {
-                        ok: true,
-                        inliers: 1.0,
-                        distance: f64::NAN,
-                        iterations: 0,
-                        note: "not refined".into(),
-                    };
+                    let q =
+                        FrameQuality { ok: true, inliers: 1.0, note: "not refined".into(), ..FrameQuality::failed() };
                     return (start, q);
                 }
                 let sd = match ScanDistance::build(scan, &params.distance) {
                     Ok(sd) => sd,
-                    Err(e) => {
-                        let q = FrameQuality {
-                            ok: false,
-                            inliers: 0.0,
-                            distance: f64::NAN,
-                            iterations: 0,
-                            note: e.to_string(),
-                        };
-                        return (start, q);
-                    }
+                    Err(e) => return (start, FrameQuality { note: e.to_string(), ..FrameQuality::failed() }),
                 };
                 let constraints = project_features(&start, &feature_vertices, &sd);
                 match fit_with_scan(&start, &faces, &sd, &constraints, &params) {
-                    Ok(r) if r.inlier_fraction >= min_inliers => {
-                        let q = FrameQuality {
-                            ok: true,
-                            inliers: r.inlier_fraction,
-                            distance: r.mean_abs_distance,
-                            iterations: r.iterations as u32,
-                            note: String::new(),
-                        };
-                        (r.vertices, q)
-                    }
                     Ok(r) => {
+                        let ok = r.inlier_fraction >= min_inliers;
                         let q = FrameQuality {
-                            ok: false,
+                            ok,
                             inliers: r.inlier_fraction,
                             distance: r.mean_abs_distance,
                             iterations: r.iterations as u32,
-                            note: format!("only {:.0}% of the surface found the scan", 100.0 * r.inlier_fraction),
+                            note: if ok {
+                                String::new()
+                            } else {
+                                format!("only {:.0}% of the surface found the scan", 100.0 * r.inlier_fraction)
+                            },
                         };
-                        (start, q)
+                        (if ok { r.vertices } else { start }, q)
                     }
-                    Err(e) => {
-                        let q = FrameQuality {
-                            ok: false,
-                            inliers: 0.0,
-                            distance: f64::NAN,
-                            iterations: 0,
-                            note: e.to_string(),
-                        };
-                        (start, q)
-                    }
+                    Err(e) => (start, FrameQuality { note: e.to_string(), ..FrameQuality::failed() }),
                 }
             };
             let results: Vec<(Vec<[f64; 3]>, FrameQuality)> = if previous {
@@ -295,11 +263,8 @@ impl Op for TrackFine {
         }
         let mf: Vec<io::MeshFrame<'_>> =
             out_frames.iter().map(|m| io::MeshFrame { subject: &m.0, frame: m.1, vertices: &m.3 }).collect();
-        let mut mesh = io::mesh_table(&mf);
-        if out_frames.iter().all(|m| m.2.is_some()) {
-            let images = out_frames.iter().flat_map(|m| std::iter::repeat_n(m.2.unwrap_or(0), m.3.len())).collect();
-            mesh = with_image_column(mesh, images);
-        }
+        let images: Vec<Option<u32>> = out_frames.iter().map(|m| m.2).collect();
+        let mesh = tracked_mesh_table(&mf, &images);
         let q = |g: &dyn Fn(&FrameQuality) -> f64| io::f64s(out_frames.iter().map(|m| g(&m.4)));
         let quality = io::table(vec![
             ("subject", io::strings(out_frames.iter().map(|m| m.0.as_str()))),
@@ -343,4 +308,11 @@ struct FrameQuality {
     distance: f64,
     iterations: u32,
     note: String,
+}
+
+impl FrameQuality {
+    /// A frame whose fit could not run at all (the caller sets the note).
+    fn failed() -> Self {
+        FrameQuality { ok: false, inliers: 0.0, distance: f64::NAN, iterations: 0, note: String::new() }
+    }
 }
