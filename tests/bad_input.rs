@@ -326,3 +326,113 @@ fn the_generic_model_passes_the_manifold_check_at_both_levels() {
     faceflow_nodes::io::check_manifold(&m.coarse.triangles, "coarse_faces").unwrap();
     faceflow_nodes::io::check_manifold(&m.fine.triangles, "fine_faces").unwrap();
 }
+
+// ---------------------------------------------------------------------------------
+// Synthesis (synth.morph, synth.transfer, eval.sequence) on a small learned model.
+
+/// Two subjects of 5 nodes moving smoothly over 20 frames, as a mesh table.
+fn moving_meshes(nodes: u32) -> Vec<u8> {
+    let mut s = Vec::new();
+    let mut f = Vec::new();
+    let mut v = Vec::new();
+    let (mut x, mut y, mut z) = (Vec::new(), Vec::new(), Vec::new());
+    for (k, subj) in ["s1", "s2"].iter().enumerate() {
+        for t in 0..20u32 {
+            let a = (t as f32 / 19.0 * std::f32::consts::PI).sin() * (1.0 + k as f32 * 0.3);
+            for n in 0..nodes {
+                s.push(*subj);
+                f.push(t);
+                v.push(n);
+                let ang = n as f32 * 1.3;
+                x.push(30.0 * ang.cos() + a * (n as f32 * 0.7).sin());
+                y.push(30.0 * ang.sin() + a * 0.5 * n as f32);
+                z.push(500.0 + 5.0 * n as f32 + a * a);
+            }
+        }
+    }
+    let b = RecordBatch::try_from_iter(vec![
+        ("subject", Arc::new(StringArray::from_iter_values(s)) as ArrayRef),
+        ("frame", Arc::new(UInt32Array::from_iter_values(f)) as ArrayRef),
+        ("vertex", Arc::new(UInt32Array::from_iter_values(v)) as ArrayRef),
+        ("x", Arc::new(Float32Array::from_iter_values(x)) as ArrayRef),
+        ("y", Arc::new(Float32Array::from_iter_values(y)) as ArrayRef),
+        ("z", Arc::new(Float32Array::from_iter_values(z)) as ArrayRef),
+    ])
+    .unwrap();
+    parquet(&b)
+}
+
+fn model_graph(rest: &str) -> String {
+    load("m.parquet", "mesh")
+        + "[nodes.norm]\nop = \"normalize\"\nin = { mesh = \"load.table\" }\n\
+           [nodes.embed]\nop = \"embed.lle\"\nin = { features = \"norm.displacements\" }\nk = 4\n\
+           [nodes.unified]\nop = \"manifold.unify\"\nin = { embedding = \"embed.embedding\" }\n\
+           [nodes.grbf]\nop = \"fit.grbf\"\nin = { unified = \"unified.unified\", mean = \"unified.mean\", features = \"norm.positions\" }\ncentres = 8\n\
+           [nodes.style]\nop = \"style.svd\"\nin = { coefficients = \"grbf.coefficients\" }\n"
+        + rest
+}
+
+const MODEL_IN: &str =
+    "tensor = \"style.tensor\", styles = \"style.styles\", centres = \"grbf.centres\", unified = \"unified.unified\", scale = \"norm.scale\"";
+
+#[test]
+fn a_morph_between_a_subject_and_itself_is_refused_before_running() {
+    let g = model_graph(&format!("[nodes.m]\nop = \"synth.morph\"\nin = {{ {MODEL_IN} }}\nfrom = \"s1\"\nto = \"s1\"\n"));
+    let (code, text) = run_graph(&[("m.parquet", &moving_meshes(5))], &g);
+    assert_eq!(code, 2, "{text}");
+    assert!(text.contains("a morph needs two subjects"), "{text}");
+}
+
+#[test]
+fn a_morph_to_an_unknown_subject_names_it_and_the_ones_there_are() {
+    let g = model_graph(&format!("[nodes.m]\nop = \"synth.morph\"\nin = {{ {MODEL_IN} }}\nfrom = \"s1\"\nto = \"s9\"\n"));
+    expect_failure(&[("m.parquet", &moving_meshes(5))], &g, "input `styles` has no subject `s9` (it has: s1, s2)");
+}
+
+#[test]
+fn a_transfer_style_weight_that_is_not_a_number_is_refused_before_running() {
+    let g = model_graph(&format!(
+        "[nodes.t]\nop = \"synth.transfer\"\nin = {{ base = \"load.table\", {MODEL_IN} }}\nstyle = {{ s1 = \"half\" }}\n"
+    ));
+    let (code, text) = run_graph(&[("m.parquet", &moving_meshes(5))], &g);
+    assert_eq!(code, 2, "{text}");
+    assert!(text.contains("the weight of `s1` must be a number"), "{text}");
+}
+
+#[test]
+fn a_transfer_base_with_other_nodes_than_the_model() {
+    let other = {
+        let dir = tempfile::tempdir().unwrap();
+        let b = mesh_batch(&[("new", 0, 0, 1.0), ("new", 0, 1, 2.0), ("new", 0, 2, 4.0)]);
+        let p = dir.path().join("b.parquet");
+        faceflow_engine::table::write_table(&p, &b).unwrap();
+        std::fs::read(p).unwrap()
+    };
+    let g = model_graph(&format!(
+        "[nodes.base]\nop = \"load.table\"\npath = \"b.parquet\"\nkind = \"mesh\"\n\
+         [nodes.t]\nop = \"synth.transfer\"\nin = {{ base = \"base.table\", {MODEL_IN} }}\nstyle = \"s1\"\n"
+    ));
+    expect_failure(
+        &[("m.parquet", &moving_meshes(5)), ("b.parquet", &other)],
+        &g,
+        "base new: the base geometry has 3 nodes, the model was learned on meshes of 5",
+    );
+}
+
+#[test]
+fn a_vertex_comparison_against_a_truth_of_another_topology() {
+    let faces = b"a,b,c\n0,1,2\n";
+    let g = model_graph(&format!(
+        "[nodes.m]\nop = \"synth.morph\"\nin = {{ {MODEL_IN} }}\nfrom = \"s1\"\nto = \"s2\"\nalphas = [1.0]\n\
+         [nodes.truth]\nop = \"load.table\"\npath = \"t.parquet\"\nkind = \"mesh\"\n\
+         [nodes.faces]\nop = \"load.table\"\npath = \"f.csv\"\nkind = \"faces\"\n\
+         [nodes.e]\nop = \"eval.sequence\"\nin = {{ mesh = \"m.mesh\", truth = \"truth.table\", faces = \"faces.table\" }}\n\
+         correspondence = \"vertex\"\ntruth_subjects = {{ \"s1-s2@1\" = \"s1\" }}\n"
+    ));
+    let truth = moving_meshes(4);
+    expect_failure(
+        &[("m.parquet", &moving_meshes(5)), ("t.parquet", &truth), ("f.csv", faces)],
+        &g,
+        "vertex correspondence needs the same vertices: truth frame 0 has 4, the sequence 5",
+    );
+}

@@ -244,6 +244,22 @@ pub fn all() -> Vec<PortKind> {
             extra: ExtraColumns::Allowed,
         },
         PortKind {
+            name: "sequence_errors",
+            doc: "eval.sequence: a synthesised sequence against the truth of the same performance, one row per frame (anchored on the truth surface at frame 0, or vertex to vertex). Columns baseline_mean_mm, baseline_p95_mm and baseline_max_mm follow when a baseline was evaluated.",
+            columns: vec![
+                subject(),
+                frame(),
+                col("vertices", UInt32, "vertices evaluated"),
+                col("mean_mm", Float64, "mean error"),
+                col("p95_mm", Float64, "95th percentile of the error"),
+                col("max_mm", Float64, "largest error"),
+                col("surface_mean_mm", Float64, "mean distance to the truth surface"),
+                col("align_rotation_deg", Float64, "rotation of the frame-0 alignment (0 without align)"),
+                col("align_translation_mm", Float64, "translation of the frame-0 alignment"),
+            ],
+            extra: ExtraColumns::Allowed,
+        },
+        PortKind {
             name: "rig_params",
             doc: "track.coarse: the coarse rig's parameters per frame, with the head pose and the fit's quality.",
             columns: vec![

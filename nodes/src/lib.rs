@@ -11,6 +11,7 @@ use faceflow_engine::{Op, Registry};
 
 pub mod capture;
 pub mod evaldepth;
+pub mod evalseq;
 pub mod evaltrack;
 pub mod exec;
 pub mod face;
@@ -23,6 +24,7 @@ pub mod register;
 pub mod render;
 pub mod rig;
 pub mod synth;
+pub mod synthesis;
 pub mod table;
 pub mod track;
 
@@ -31,6 +33,7 @@ pub fn all() -> Vec<Arc<dyn Op>> {
     vec![
         Arc::new(learn::op::EmbedLle),
         Arc::new(evaldepth::op::EvalDepth),
+        Arc::new(evalseq::op::EvalSequence),
         Arc::new(evaltrack::op::EvalTracking),
         Arc::new(exec::Exec),
         Arc::new(exec::ExecPerSubject),
@@ -49,6 +52,8 @@ pub fn all() -> Vec<Arc<dyn Op>> {
         Arc::new(capture::op::SaveCapture),
         Arc::new(learn::op::StyleSvd),
         Arc::new(synth::capture_op::SynthCapture),
+        Arc::new(synthesis::op::SynthMorph),
+        Arc::new(synthesis::op::SynthTransfer),
         Arc::new(synth::op::SynthTruth),
         Arc::new(table::util::Concat),
         Arc::new(table::util::Scale),

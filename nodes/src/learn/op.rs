@@ -22,7 +22,7 @@ fn err(e: impl std::fmt::Display) -> OpError {
 }
 
 /// One subject's sequence: frame numbers, row-major frames x dims values, dims.
-type Sequence = (Vec<u32>, Vec<f64>, usize);
+pub(crate) type Sequence = (Vec<u32>, Vec<f64>, usize);
 
 /// One subject's embedding: frame numbers and the T x e coordinates.
 type SubjectEmbedding = (Vec<u32>, Mat<f64>);
@@ -52,7 +52,7 @@ fn subject_matrix(rows: &[(String, u32, Vec<f64>)], port: &str) -> Result<Sequen
 }
 
 /// Groups a features table by subject (sorted).
-fn by_subject(batch: &RecordBatch, port: &str) -> Result<BTreeMap<String, Sequence>, OpError> {
+pub(crate) fn by_subject(batch: &RecordBatch, port: &str) -> Result<BTreeMap<String, Sequence>, OpError> {
     let rows = features_rows(batch)?;
     let mut groups: BTreeMap<String, Vec<(String, u32, Vec<f64>)>> = BTreeMap::new();
     for r in rows {

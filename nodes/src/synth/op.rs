@@ -289,7 +289,7 @@ impl Op for SynthTruth {
          identity modes, expression = sum of ARKit shapes weighted by the subject's style curves (intensity, asymmetry, \
          onset, apex, release, auxiliary shapes), small smooth head motion, placed in the camera frame at the working \
          distance (cm converted to mm). Any identity with any style: `{ name = \"c_as_a\", identity_seed = 3, styles = \
-         [\"s1\"] }` is subject 3 performing style s1. Frame f is at time f / fps. Also gives the ICT vertex of each \
+         [\"s1\"] }` is subject 3 performing style s1. Frame f is at time start_s + f / fps. Also gives the ICT vertex of each \
          named feature point of the generic model."
     }
     fn version(&self) -> u32 {
@@ -304,6 +304,13 @@ impl Op for SynthTruth {
             120.0,
             "frame rate of the timeline (the paper's 120 Hz sliding window)",
         ));
+        p.push(ParamDecl::new(
+            "start_s",
+            ParamTy::Float { min: Some(0.0), max: None },
+            0.0,
+            "time of frame 0, s (frame f is at start_s + f / fps): e.g. the middle image of a capture's first \
+             pattern block, to give the truth of another identity at a tracked sequence's instants",
+        ));
         p
     }
     fn outputs(&self) -> Vec<PortDecl> {
@@ -315,7 +322,8 @@ impl Op for SynthTruth {
         let synth = synth_from_params(ctx.params)?;
         let n = ctx.params.usize("frames")?;
         let fps = ctx.params.f64("fps")?;
-        let times: Vec<f64> = (0..n).map(|f| f as f64 / fps).collect();
+        let start = ctx.params.f64("start_s")?;
+        let times: Vec<f64> = (0..n).map(|f| start + f as f64 / fps).collect();
         let frames = truth_frames(&synth, &times)?;
         let mut out = Outputs::new();
         truth_tables(&synth, &frames, &mut out);

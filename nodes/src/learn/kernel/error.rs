@@ -30,6 +30,11 @@ pub enum LearnError {
         /// What is degenerate.
         message: String,
     },
+    /// Inputs that do not fit together (e.g. a base mesh of another topology than the model).
+    Input {
+        /// What does not fit.
+        message: String,
+    },
     /// A numerical factorisation or iteration failed.
     Numerical {
         /// What failed.
@@ -48,6 +53,7 @@ impl fmt::Display for LearnError {
             }
             LearnError::Parameter { message } => write!(f, "invalid parameter: {message}"),
             LearnError::Degenerate { message } => write!(f, "degenerate input: {message}"),
+            LearnError::Input { message } => write!(f, "{message}"),
             LearnError::Numerical { message } => write!(f, "numerical failure: {message}"),
         }
     }
@@ -60,6 +66,10 @@ pub type Result<T> = std::result::Result<T, LearnError>;
 
 pub(crate) fn param(message: impl Into<String>) -> LearnError {
     LearnError::Parameter { message: message.into() }
+}
+
+pub(crate) fn input(message: impl Into<String>) -> LearnError {
+    LearnError::Input { message: message.into() }
 }
 
 pub(crate) fn degenerate(message: impl Into<String>) -> LearnError {

@@ -19,4 +19,4 @@ pub mod tps;
 pub mod unify;
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

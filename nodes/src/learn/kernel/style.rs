@@ -127,30 +127,43 @@ impl StyleModel {
 
     /// `B(b) = A x_3 b`, a `d x n` mapping, for any style vector `b` of length `J`.
     pub fn mapping(&self, b: &[f64]) -> Result<Mat<f64>> {
-        if b.len() != self.components() {
-            return Err(LearnError::Shape { what: "style vector".into(), expected: self.components(), got: b.len() });
-        }
-        if !b.iter().all(|v| v.is_finite()) {
-            return Err(LearnError::NonFinite { what: "style vector".into() });
-        }
-        let mut out = Mat::<f64>::zeros(self.rows, self.cols);
-        for c in 0..self.cols {
-            for r in 0..self.rows {
-                let i = c * self.rows + r;
-                let mut s = 0.0;
-                for (j, bj) in b.iter().enumerate() {
-                    s += self.tensor[(i, j)] * bj;
-                }
-                out[(r, c)] = s;
-            }
-        }
-        Ok(out)
+        style_mapping(self.tensor.as_ref(), self.rows, self.cols, b)
     }
 
     /// The style `alpha b1 + (1 - alpha) b2` (eq. 5).
     pub fn blend(b1: &[f64], b2: &[f64], alpha: f64) -> Vec<f64> {
         b1.iter().zip(b2).map(|(x, y)| alpha * x + (1.0 - alpha) * y).collect()
     }
+}
+
+/// `B(b) = A x_3 b = sum_j b_j A_j` for a tensor stored as in [`StyleModel::tensor`]
+/// (`(d n) x J`, column `j` = vec(A_j) column-major), returned as `d x n`.
+pub fn style_mapping(tensor: MatRef<'_, f64>, rows: usize, cols: usize, b: &[f64]) -> Result<Mat<f64>> {
+    if tensor.nrows() != rows * cols {
+        return Err(LearnError::Shape {
+            what: "style tensor rows (d x n)".into(),
+            expected: rows * cols,
+            got: tensor.nrows(),
+        });
+    }
+    if b.len() != tensor.ncols() {
+        return Err(LearnError::Shape { what: "style vector".into(), expected: tensor.ncols(), got: b.len() });
+    }
+    if !b.iter().all(|v| v.is_finite()) {
+        return Err(LearnError::NonFinite { what: "style vector".into() });
+    }
+    let mut out = Mat::<f64>::zeros(rows, cols);
+    for c in 0..cols {
+        for r in 0..rows {
+            let i = c * rows + r;
+            let mut s = 0.0;
+            for (j, bj) in b.iter().enumerate() {
+                s += tensor[(i, j)] * bj;
+            }
+            out[(r, c)] = s;
+        }
+    }
+    Ok(out)
 }
 
 #[cfg(test)]
