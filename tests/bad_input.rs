@@ -377,7 +377,8 @@ const MODEL_IN: &str =
 
 #[test]
 fn a_morph_between_a_subject_and_itself_is_refused_before_running() {
-    let g = model_graph(&format!("[nodes.m]\nop = \"synth.morph\"\nin = {{ {MODEL_IN} }}\nfrom = \"s1\"\nto = \"s1\"\n"));
+    let g =
+        model_graph(&format!("[nodes.m]\nop = \"synth.morph\"\nin = {{ {MODEL_IN} }}\nfrom = \"s1\"\nto = \"s1\"\n"));
     let (code, text) = run_graph(&[("m.parquet", &moving_meshes(5))], &g);
     assert_eq!(code, 2, "{text}");
     assert!(text.contains("a morph needs two subjects"), "{text}");
@@ -385,7 +386,8 @@ fn a_morph_between_a_subject_and_itself_is_refused_before_running() {
 
 #[test]
 fn a_morph_to_an_unknown_subject_names_it_and_the_ones_there_are() {
-    let g = model_graph(&format!("[nodes.m]\nop = \"synth.morph\"\nin = {{ {MODEL_IN} }}\nfrom = \"s1\"\nto = \"s9\"\n"));
+    let g =
+        model_graph(&format!("[nodes.m]\nop = \"synth.morph\"\nin = {{ {MODEL_IN} }}\nfrom = \"s1\"\nto = \"s9\"\n"));
     expect_failure(&[("m.parquet", &moving_meshes(5))], &g, "input `styles` has no subject `s9` (it has: s1, s2)");
 }
 

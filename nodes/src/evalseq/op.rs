@@ -89,6 +89,12 @@ impl Op for EvalSequence {
             ),
             ParamDecl::new("align", ParamTy::Bool, false, "fit frame 0 rigidly onto the truth's frame 0 first"),
             ParamDecl::new(
+                "subjects",
+                ParamTy::List(Box::new(ParamTy::Str)),
+                toml::Value::Array(Vec::new()),
+                "the subjects to evaluate (default: all); others give no rows",
+            ),
+            ParamDecl::new(
                 "truth_subjects",
                 ParamTy::Table,
                 toml::Value::Table(toml::Table::new()),
@@ -137,7 +143,9 @@ impl Op for EvalSequence {
             align: p.bool("align")?,
             ..SeqParams::default()
         };
-        let subjects: std::collections::BTreeSet<&str> = seq.keys().map(|k| k.0.as_str()).collect();
+        let only: Vec<String> = p.parse_one("subjects")?;
+        let subjects: std::collections::BTreeSet<&str> =
+            seq.keys().map(|k| k.0.as_str()).filter(|s| only.is_empty() || only.iter().any(|o| o == s)).collect();
         let mut rows = Vec::new();
         for s in subjects {
             let ts = names.get(s).map(|x| x.as_str()).unwrap_or(s);

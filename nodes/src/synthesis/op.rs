@@ -204,13 +204,13 @@ impl Op for SynthMorph {
         "Style morphing (paper §5.1, eq. 5) with a model learned from normalize's positions: frame t has the style \
          b = a b1 + (1 - a) b2 of subjects `from` (a = 1) and `to` (a = 0), the unified coordinates of the chosen \
          timing, and is denormalised with the blended face size and centroid, so a morph moves geometry and \
-         expression together; a = 1 gives back `from`'s sequence and a = 0 `to`'s. One output sequence per value \
-         of `alphas` (subject `FROM-TO@A`), or with schedule = \"ramp\" one sequence (`FROM-TO@ramp`) whose a goes \
+         expression together; with timing = \"blend\" a = 1 gives back `from`'s sequence and a = 0 `to`'s (each \
+         with its own timing). One output sequence per value of `alphas` (subject `FROM-TO@A`), or with schedule = \"ramp\" one sequence (`FROM-TO@ramp`) whose a goes \
          linearly from the first to the last value over time (dynamic morphing). Sequences have `from`'s frame count \
          unless `frames` says otherwise; the other subject is read at the same normalised time."
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn params(&self) -> Vec<ParamDecl> {
         vec![
@@ -230,9 +230,11 @@ impl Op for SynthMorph {
             ),
             ParamDecl::new(
                 "timing",
-                ParamTy::Choice(vec!["blend", "from", "to"]),
-                "blend",
-                "unified coordinates that drive time: blended with a, or one subject's",
+                ParamTy::Choice(vec!["from", "to", "blend"]),
+                "from",
+                "unified coordinates that drive time: `from`'s or `to`'s (every sequence at the same points of the \
+                 manifold), or blended with a (a = 1 and a = 0 then reproduce each subject with its own timing; \
+                 in between the blend can leave the manifold, where the mapping extrapolates)",
             ),
             ParamDecl::new(
                 "frames",
@@ -272,9 +274,9 @@ impl Op for SynthMorph {
         let b = [lookup(&styles, from, "styles")?.as_slice(), lookup(&styles, to, "styles")?.as_slice()];
         let tr = [lookup(&tracks, from, "unified")?, lookup(&tracks, to, "unified")?];
         let timing = match p.str("timing")? {
-            "from" => MorphTiming::First,
             "to" => MorphTiming::Second,
-            _ => MorphTiming::Blend,
+            "blend" => MorphTiming::Blend,
+            _ => MorphTiming::First,
         };
         let n = match p.usize("frames")? {
             0 => tr[0].frames(),
