@@ -95,3 +95,71 @@ fn meshes_sheets_and_plots_are_written_and_the_glb_passes_the_khronos_validator(
         assert_eq!(report["info"]["animationCount"], 1, "{}", report["info"]);
     }
 }
+
+/// Mean colour of the non-background pixels of a PNG, and how many there are.
+fn face_colour(png: &Path) -> ([f64; 3], usize) {
+    let img = image::open(png).unwrap().to_rgb8();
+    let (mut sum, mut n) = ([0.0f64; 3], 0usize);
+    for p in img.pixels() {
+        if p.0 != [255, 255, 255] && p.0.iter().any(|&c| c > 40) {
+            for k in 0..3 {
+                sum[k] += p.0[k] as f64;
+            }
+            n += 1;
+        }
+    }
+    (sum.map(|s| s / n.max(1) as f64), n)
+}
+
+#[test]
+fn a_contact_sheet_can_be_textured_from_the_capture() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = env!("CARGO_MANIFEST_DIR");
+    let g = common::write(
+        &dir.path().join("g.toml"),
+        &format!(
+            r#"[nodes.scan]
+op = "synth.capture"
+ict = "{root}/datasets/ict-face-light"
+mediapipe = "{root}/datasets/mediapipe-face"
+frames = 1
+subjects = [{{ name = "s1", identity_seed = 1, styles = ["s1"] }}]
+
+[nodes.plain]
+op = "render.sheet"
+in = {{ mesh = "scan.mesh", faces = "scan.faces" }}
+path = "plain.png"
+frames = [0]
+tile_px = 128
+supersample = 1
+
+[nodes.textured]
+op = "render.sheet"
+in = {{ mesh = "scan.mesh", faces = "scan.faces", textures = "scan.textures", capture = "scan.capture" }}
+path = "textured.png"
+frames = [0]
+tile_px = 128
+supersample = 1
+
+[nodes.no_calibration]
+op = "render.sheet"
+in = {{ mesh = "scan.mesh", faces = "scan.faces", textures = "scan.textures" }}
+path = "bad.png"
+frames = [0]
+"#
+        ),
+    );
+    let r = common::run(&g, &[], 2);
+    let (plain, np) = face_colour(&dir.path().join("plain.png"));
+    let (tex, nt) = face_colour(&dir.path().join("textured.png"));
+    // The plain sheet is grey (R = G = B up to shading); the textured one has the
+    // synthetic skin's colour, red above green above blue, over most of the silhouette
+    // (what the camera did not see, such as the neck under the chin and the projector's
+    // shadow, takes the texture's dark pixels).
+    assert!(np > 1000 && nt as f64 > 0.6 * np as f64, "{np} plain vs {nt} textured face pixels");
+    assert!((plain[0] - plain[2]).abs() < 2.0, "plain sheet not grey: {plain:?}");
+    assert!(tex[0] > tex[1] + 5.0 && tex[1] > tex[2], "textured sheet not skin-coloured: {tex:?}");
+    // Textures without the capture's calibration: a clear error naming the missing input.
+    let msg = r.failures.iter().find(|(n, _)| n == "no_calibration").map(|(_, m)| m.clone()).unwrap_or_default();
+    assert!(msg.contains("input `textures` needs input `capture` too"), "{:?}", r.failures);
+}

@@ -7,7 +7,9 @@ use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, PathRole
 
 use super::kernel::export::{glb_bytes, obj_bytes, ply_bytes, GlbParams, ObjParams, PlyFormat, PlyParams};
 use super::kernel::plot::{bar_chart, plot3d, BarGroup, Plot3dParams, PlotParams, Series3d};
-use super::kernel::raster::{contact_sheet, encode_png, render_tiles, Camera, Pose, RenderParams, SheetParams};
+use super::kernel::raster::{
+    contact_sheet, encode_png, render_tiles, sample_texture_uv, Camera, Pose, RenderParams, SheetParams,
+};
 use crate::io;
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), OpError> {
@@ -164,7 +166,9 @@ impl Op for RenderSheet {
     fn doc(&self) -> &'static str {
         "Renders a mesh sequence into one PNG contact sheet (the paper's Figs. 5, 7, 9, 10): one row per subject (or \
          per synthesized style), one column per chosen frame, shaded with a software rasteriser (z-buffer, Lambert \
-         and Blinn-Phong, supersampled) in an orthographic view of the camera frame fitted to all tiles."
+         and Blinn-Phong, supersampled) in an orthographic view of the camera frame fitted to all tiles; optionally \
+         textured from the capture's colour images (each vertex projected into its frame's image through the \
+         calibrated camera, lens distortion included)."
     }
     fn version(&self) -> u32 {
         1
@@ -192,12 +196,31 @@ impl Op for RenderSheet {
             ),
             ParamDecl::new("title", ParamTy::Str, "", "title above the grid"),
             ParamDecl::new("supersample", ParamTy::Int { min: Some(1), max: Some(8) }, 3, "samples per pixel side"),
+            ParamDecl::new(
+                "texture",
+                ParamTy::Choice(vec!["each", "first"]),
+                "each",
+                "with `textures`: each frame coloured from its own texture image, or every frame with the colours \
+                 its vertices took from the first frame's (the texture then moves with the mesh: for synthesised \
+                 sequences on a captured base)",
+            ),
         ]
     }
     fn inputs(&self) -> Vec<PortDecl> {
         vec![
             PortDecl::new("mesh", "mesh", "mesh sequence (camera frame)"),
             PortDecl::new("faces", "faces", "its triangles"),
+            PortDecl::optional(
+                "textures",
+                "textures",
+                "colour images of the capture (synth.capture, load.capture): vertices are coloured by projecting \
+                 them into the image of their subject and frame; subjects without images stay grey",
+            ),
+            PortDecl::optional(
+                "capture",
+                "capture",
+                "the capture, for its camera calibration (needed with `textures`)",
+            ),
         ]
     }
     fn outputs(&self) -> Vec<PortDecl> {
@@ -218,9 +241,11 @@ impl Op for RenderSheet {
         let ncol = if chosen.is_empty() { ctx.params.usize("columns")? } else { chosen.len() };
         let tile = ctx.params.usize("tile_px")? as u32;
         let mut tiles_src: Vec<&[[f32; 3]]> = Vec::new();
+        // Per tile: subject, frame number, and the subject's first frame.
+        let mut tile_of: Vec<(&str, u32, &[[f32; 3]])> = Vec::new();
         let mut col_labels: Vec<String> = Vec::new();
         let mut slots: Vec<Option<usize>> = Vec::new();
-        for frames in subjects.values() {
+        for (name, frames) in &subjects {
             let pick: Vec<Option<usize>> = if chosen.is_empty() {
                 (0..ncol).map(|c| Some(if ncol == 1 { 0 } else { c * (frames.len() - 1) / (ncol - 1) })).collect()
             } else {
@@ -240,6 +265,7 @@ impl Op for RenderSheet {
             for p in pick {
                 slots.push(p.map(|i| {
                     tiles_src.push(frames[i].1.as_slice());
+                    tile_of.push((name.as_str(), frames[i].0, frames[0].1.as_slice()));
                     tiles_src.len() - 1
                 }));
             }
@@ -255,7 +281,42 @@ impl Op for RenderSheet {
             supersample: ctx.params.usize("supersample")? as u32,
             ..RenderParams::default()
         };
-        let rendered = render_tiles(&tiles_src, &faces, None, &camera, &rp).map_err(|e| OpError::new(e.to_string()))?;
+        let colors = match inputs.opt("textures") {
+            None => None,
+            Some(tb) => {
+                let cap = inputs.opt("capture").ok_or_else(|| {
+                    OpError::new(
+                        "input `textures` needs input `capture` too (its camera calibration projects the vertices)",
+                    )
+                })?;
+                let rig = crate::capture::op::rig_of(cap, "capture")?;
+                let tex = crate::capture::op::textures_of(tb, "textures")?;
+                let first = ctx.params.str("texture")? == "first";
+                let mut out = Vec::with_capacity(tiles_src.len());
+                for (pos, (name, frame, first_pos)) in tiles_src.iter().zip(&tile_of) {
+                    let (pts, f) = if first { (*first_pos, 0) } else { (*pos, *frame as usize) };
+                    let c = match tex.get(*name).and_then(|t| t.get(f)) {
+                        Some(img) => {
+                            let img = super::kernel::raster::Rgb8Image {
+                                width: img.width,
+                                height: img.height,
+                                data: img.data.clone(),
+                            };
+                            let uv: Vec<Option<[f64; 2]>> =
+                                pts.iter().map(|p| rig.camera.project(p.map(f64::from))).collect();
+                            sample_texture_uv(&img, &uv, rp.base_color)
+                                .map_err(|e| OpError::new(format!("input `textures`: subject {name} frame {f}: {e}")))?
+                        }
+                        None => vec![rp.base_color; pos.len()],
+                    };
+                    out.push(c);
+                }
+                Some(out)
+            }
+        };
+        let color_refs: Option<Vec<&[[u8; 3]]>> = colors.as_ref().map(|c| c.iter().map(|v| v.as_slice()).collect());
+        let rendered = render_tiles(&tiles_src, &faces, color_refs.as_deref(), &camera, &rp)
+            .map_err(|e| OpError::new(e.to_string()))?;
         let blank = super::kernel::raster::Rgb8Image::new(tile, tile, rp.background);
         let tiles: Vec<_> =
             slots.iter().map(|s| s.map(|i| rendered[i].clone()).unwrap_or_else(|| blank.clone())).collect();

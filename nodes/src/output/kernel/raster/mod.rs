@@ -8,7 +8,7 @@ mod sheet;
 #[cfg(test)]
 mod tests;
 
-pub use render::{render, sample_texture_at_projection, Camera, Pose, RenderOutput, RenderParams};
+pub use render::{render, sample_texture_at_projection, sample_texture_uv, Camera, Pose, RenderOutput, RenderParams};
 pub use sheet::{contact_sheet, render_tiles, SheetParams};
 
 use std::fmt;

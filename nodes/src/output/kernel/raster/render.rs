@@ -557,6 +557,18 @@ pub fn sample_texture_at_projection(
     fallback: [u8; 3],
 ) -> Result<Vec<[u8; 3]>, RasterError> {
     camera.check()?;
+    let uv: Vec<Option<[f64; 2]>> = positions.par_iter().map(|&pt| camera.project(pt).map(|p| [p[0], p[1]])).collect();
+    sample_texture_uv(texture, &uv, fallback)
+}
+
+/// Per-vertex colours sampled bilinearly from a texture image at given pixel
+/// coordinates (`None`, non-finite or outside the image: `fallback`). Lets a caller
+/// project with its own camera model (e.g. one with lens distortion).
+pub fn sample_texture_uv(
+    texture: &Rgb8Image,
+    uv: &[Option<[f64; 2]>],
+    fallback: [u8; 3],
+) -> Result<Vec<[u8; 3]>, RasterError> {
     if texture.data.len() != 3 * texture.width as usize * texture.height as usize
         || texture.width == 0
         || texture.height == 0
@@ -564,10 +576,10 @@ pub fn sample_texture_at_projection(
         return Err(RasterError::BadParameter("texture image has an inconsistent size".into()));
     }
     let (w, h) = (texture.width as f64, texture.height as f64);
-    Ok(positions
+    Ok(uv
         .par_iter()
-        .map(|&pt| {
-            let Some([u, v, _]) = camera.project(pt) else {
+        .map(|&p| {
+            let Some([u, v]) = p else {
                 return fallback;
             };
             if !(u.is_finite() && v.is_finite()) || u < 0.0 || v < 0.0 || u > w - 1.0 || v > h - 1.0 {
