@@ -2,7 +2,9 @@
 //! - rendering one 512 x 512 image of the ICT face through the default rig (issue 3);
 //! - decoding one 512 x 512 3-D frame, spatial (the paper's single 3-step set with the
 //!   marker) and temporal (two sets) (issue 4);
-//! - LLE of 150 frames x 24,000 dimensions (issue 7);
+//! - LLE of 150 frames x 24,000 and of 10,000 frames x 300 dimensions, and the GRBF fit
+//!   of 3 subjects at d = 24,000 (issue 7; tools/bench_sklearn.py times scikit-learn and
+//!   scipy on the same inputs, results in tools/bench_learn_result.txt);
 //! - one constrained FFD fit of an ~8K-vertex model to a ~75K-point scan, 2-level
 //!   tracking preset (issue 5).
 //!
@@ -60,22 +62,91 @@ fn bench_decode(c: &mut Criterion) {
     });
 }
 
+/// The closed-form data of `nodes/examples/bench_learn.rs` and `tools/bench_sklearn.py`
+/// (both sides time identical inputs), row-major `frames x dims`:
+/// `x[t, a] = sin(f_a s_t + p_a) + 0.01 sin(12.9898 t + 78.233 a)`,
+/// `s_t = 3 t / (T - 1)`, `f_a = 1 + 0.25 (a mod 7)`, `p_a = 0.37 a`.
+fn learn_data(frames: usize, dims: usize) -> Vec<f64> {
+    let mut d = Vec::with_capacity(frames * dims);
+    for t in 0..frames {
+        let s = 3.0 * t as f64 / (frames - 1) as f64;
+        for a in 0..dims {
+            let f = 1.0 + 0.25 * (a % 7) as f64;
+            let p = 0.37 * a as f64;
+            d.push((f * s + p).sin() + 0.01 * (12.9898 * t as f64 + 78.233 * a as f64).sin());
+        }
+    }
+    d
+}
+
 fn bench_lle(c: &mut Criterion) {
-    let (t, d) = (150usize, 24_000usize);
-    let data: Vec<f64> = (0..t * d)
-        .map(|i| {
-            let (r, a) = ((i / d) as f64, (i % d) as f64);
-            (0.013 * (a + 1.0) * r / t as f64 * 6.0 + 0.1 * a).sin() + 0.01 * (12.9898 * r + 78.233 * a).sin()
-        })
-        .collect();
-    let p = faceflow_nodes::learn::kernel::lle::LleParams::default();
+    use faceflow_nodes::learn::kernel::lle::{lle, LleParams};
+    // k = 8, e = 3, reg = 1e-3 (sklearn's n_neighbors=8, n_components=3, reg=1e-3).
+    let p = LleParams { n_neighbors: 8, n_components: 3, reg: 1e-3, ..LleParams::default() };
     let mut g = c.benchmark_group("lle");
     g.sample_size(10);
-    g.bench_function("lle_150x24000", |b| {
-        b.iter(|| std::hint::black_box(faceflow_nodes::learn::kernel::lle::lle(&data, t, d, &p).unwrap()))
+    let (t, d) = (150usize, 24_000usize);
+    let data = learn_data(t, d);
+    g.bench_function("lle_150x24000", |b| b.iter(|| std::hint::black_box(lle(&data, t, d, &p).unwrap())));
+    // 10,000 frames: the sparse solver (Auto, above dense_max_frames). Seconds per
+    // iteration at most, so a short warm-up and 10 samples.
+    let (t, d) = (10_000usize, 300usize);
+    let data = learn_data(t, d);
+    g.warm_up_time(std::time::Duration::from_secs(1));
+    g.measurement_time(std::time::Duration::from_secs(15));
+    g.bench_function("lle_10000x300", |b| b.iter(|| std::hint::black_box(lle(&data, t, d, &p).unwrap())));
+    g.finish();
+}
+
+fn bench_grbf(c: &mut Criterion) {
+    use faceflow_nodes::learn::kernel::grbf::{fit_grbf, GrbfParams, SubjectData};
+    use faceflow_nodes::learn::kernel::tps::design;
+    // 3 subjects x 150 frames, d = 24,000, unified coordinates on smooth curves in R^3
+    // (subject s: [u, sin(2u + 0.1 s), cos(3u)], u in [0, 1]); the same problem as
+    // tools/bench_sklearn.py.
+    let (t, dims) = (150usize, 24_000usize);
+    let motion = learn_data(t, dims);
+    let own: Vec<Vec<f64>> = (0..3)
+        .map(|s| {
+            (0..t)
+                .flat_map(|i| {
+                    let u = i as f64 / (t - 1) as f64;
+                    [u, (2.0 * u + s as f64 * 0.1).sin(), (3.0 * u).cos()]
+                })
+                .collect()
+        })
+        .collect();
+    // The root crate does not depend on faer: the T x 3 coordinate matrices are columns
+    // 1..=3 of the TPS design matrix without centres, [1, x].
+    let designs: Vec<_> = own.iter().map(|pts| design(&[], 3, pts)).collect();
+    let subs: Vec<SubjectData<'_>> =
+        designs.iter().map(|m| SubjectData { coords: m.as_ref().subcols(1, 3), motion: &motion }).collect();
+    let mut g = c.benchmark_group("grbf");
+    g.sample_size(10);
+    // N = 30 centres shared by all subjects, along [u, sin 2u, cos 3u].
+    let n = 30;
+    let centres: Vec<f64> = (0..n)
+        .flat_map(|i| {
+            let u = i as f64 / (n - 1) as f64;
+            [u, (2.0 * u).sin(), (3.0 * u).cos()]
+        })
+        .collect();
+    let gp = GrbfParams { centres: n, ..GrbfParams::default() };
+    g.bench_function("grbf_fit_3x24000", |b| {
+        b.iter(|| std::hint::black_box(fit_grbf(&centres, 3, &subs, dims, &gp).unwrap()))
+    });
+    // scipy's RBFInterpolator places a centre at every data point: the same problem here
+    // is one fit per subject with its own 150 frames as centres (smoothing TPS).
+    let gp150 = GrbfParams { centres: t, ..GrbfParams::default() };
+    g.bench_function("grbf_fit_3x24000_centres_at_data", |b| {
+        b.iter(|| {
+            for (sub, cen) in subs.iter().zip(&own) {
+                std::hint::black_box(fit_grbf(cen, 3, std::slice::from_ref(sub), dims, &gp150).unwrap());
+            }
+        })
     });
     g.finish();
 }
 
-criterion_group!(benches, bench_render, bench_decode, bench_lle);
+criterion_group!(benches, bench_render, bench_decode, bench_lle, bench_grbf);
 criterion_main!(benches);

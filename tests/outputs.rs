@@ -102,8 +102,8 @@ fn face_colour(png: &Path) -> ([f64; 3], usize) {
     let (mut sum, mut n) = ([0.0f64; 3], 0usize);
     for p in img.pixels() {
         if p.0 != [255, 255, 255] && p.0.iter().any(|&c| c > 40) {
-            for k in 0..3 {
-                sum[k] += p.0[k] as f64;
+            for (s, c) in sum.iter_mut().zip(p.0) {
+                *s += c as f64;
             }
             n += 1;
         }
