@@ -163,3 +163,58 @@ frames = [0]
     let msg = r.failures.iter().find(|(n, _)| n == "no_calibration").map(|(_, m)| m.clone()).unwrap_or_default();
     assert!(msg.contains("input `textures` needs input `capture` too"), "{:?}", r.failures);
 }
+
+#[test]
+fn sinks_and_exports_whose_files_are_in_place_are_not_redone_but_deleted_or_edited_ones_are() {
+    use faceflow_engine::Outcome;
+    let dir = tempfile::tempdir().unwrap();
+    let g = common::write(
+        &dir.path().join("g.toml"),
+        r#"[nodes.gen]
+op = "table.synthetic"
+frames = 30
+
+[nodes.lle]
+op = "embed.lle"
+in = { features = "gen.features" }
+k = 6
+
+[nodes.plot]
+op = "plot.embedding"
+in = { embedding = "lle.embedding" }
+path = "out/embedding.png"
+
+[[export]]
+from = "lle.embedding"
+path = "out/embedding.csv"
+"#,
+    );
+    let outcome = |r: &faceflow_engine::RunReport, node: &str| {
+        r.events.iter().rev().find(|e| e.node == node).map(|e| e.outcome).unwrap()
+    };
+    let (png, csv) = (dir.path().join("out/embedding.png"), dir.path().join("out/embedding.csv"));
+    let r = common::run(&g, &[], 2);
+    assert!(r.ok(), "{:?}", r.failures);
+    assert_eq!(outcome(&r, "plot"), Outcome::Computed);
+    let (h_png, h_csv) = (common::file_hash(&png), common::file_hash(&csv));
+    let csv_time = std::fs::metadata(&csv).unwrap().modified().unwrap();
+    // Nothing changed: the sink is taken as done, the export is not rewritten.
+    let r = common::run(&g, &[], 2);
+    assert_eq!(outcome(&r, "plot"), Outcome::Cached);
+    assert_eq!(r.outputs.get("plot", "files").unwrap().num_rows(), 1, "the listing is still there for readers");
+    assert_eq!(std::fs::metadata(&csv).unwrap().modified().unwrap(), csv_time);
+    assert!(r.record.exports.iter().any(|e| e.ends_with("embedding.csv")));
+    // Deleted files come back; edited ones are restored.
+    std::fs::remove_file(&png).unwrap();
+    std::fs::write(&csv, "edited by hand\n").unwrap();
+    let r = common::run(&g, &[], 2);
+    assert_eq!(outcome(&r, "plot"), Outcome::Computed);
+    assert_eq!((common::file_hash(&png), common::file_hash(&csv)), (h_png.clone(), h_csv));
+    std::fs::write(&png, b"not a png").unwrap();
+    let r = common::run(&g, &[], 2);
+    assert_eq!(outcome(&r, "plot"), Outcome::Computed);
+    assert_eq!(common::file_hash(&png), h_png);
+    // A changed input runs the sink again.
+    let r = common::run(&g, &["lle.k=7"], 2);
+    assert_eq!(outcome(&r, "plot"), Outcome::Computed);
+}

@@ -441,8 +441,26 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
             if failed[ex.node] {
                 continue;
             }
+            // An export whose file already holds this very table (same port key, same
+            // bytes as when it was written) is not written again.
+            let stamp = outputs.ports.get(&(node.id.clone(), ex.port.clone())).map(|st| {
+                let mut h = KeyHasher::new("export-stamp");
+                h.str(&st.whole_key);
+                h.str(&ex.path.display().to_string());
+                opts.cache.root().join("exports").join(h.finish_hex())
+            });
+            let current = stamp.as_ref().and_then(|p| std::fs::read_to_string(p).ok());
+            if current.is_some() && current == file_hash(&ex.path.display().to_string()) {
+                exported.push(ex.path.display().to_string());
+                continue;
+            }
             match outputs.get(&node.id, &ex.port).and_then(|b| table::write_table(&ex.path, &b)) {
-                Ok(()) => exported.push(ex.path.display().to_string()),
+                Ok(()) => {
+                    if let (Some(p), Some(h)) = (&stamp, file_hash(&ex.path.display().to_string())) {
+                        let _ = write_stamp(p, &h);
+                    }
+                    exported.push(ex.path.display().to_string())
+                }
                 Err(e) => failures.push((node.id.clone(), format!("export to {}: {e}", ex.path.display()))),
             }
         }
@@ -809,6 +827,81 @@ fn run_guarded(
     })
 }
 
+/// A sink's outputs as in-memory port states.
+fn memory_ports(node: &Node, key: &str, outputs: &crate::op::Outputs) -> Vec<Arc<PortState>> {
+    node.output_decls
+        .iter()
+        .map(|d| {
+            let st = PortState {
+                port: d.name.clone(),
+                source: Source::Memory,
+                whole_key: key.to_string(),
+                digests: None,
+                loaded: OnceLock::new(),
+            };
+            if let Some(b) = outputs.get(&d.name) {
+                let _ = st.loaded.set(Arc::new(b.clone()));
+            }
+            Arc::new(st)
+        })
+        .collect()
+}
+
+/// The blake3 of a file, hex, or `None` when it cannot be read.
+fn file_hash(path: &str) -> Option<String> {
+    let mut h = blake3::Hasher::new();
+    let mut f = std::fs::File::open(path).ok()?;
+    std::io::copy(&mut f, &mut h).ok()?;
+    Some(h.finalize().to_hex().to_string())
+}
+
+/// Writes a stamp file atomically (temporary file, then rename).
+fn write_stamp(path: &std::path::Path, text: &str) -> std::io::Result<()> {
+    let dir = path.parent().expect("stamps live in a folder");
+    std::fs::create_dir_all(dir)?;
+    let tmp =
+        dir.join(format!(".{}.{}", std::process::id(), path.file_name().and_then(|n| n.to_str()).unwrap_or("stamp")));
+    std::fs::write(&tmp, text)?;
+    std::fs::rename(&tmp, path)
+}
+
+/// A sink's listing with a `blake3` column: the hash of every listed file as written.
+fn stamp_listing(listing: &RecordBatch) -> Result<RecordBatch, String> {
+    use arrow_array::{Array, StringArray};
+    let paths = listing
+        .column_by_name("path")
+        .and_then(|c| c.as_any().downcast_ref::<StringArray>())
+        .ok_or("a sink's file listing needs a Utf8 column `path`")?;
+    let hashes: Vec<String> = (0..paths.len())
+        .map(|i| {
+            file_hash(paths.value(i)).ok_or_else(|| format!("cannot read back the file it wrote, {}", paths.value(i)))
+        })
+        .collect::<Result<_, _>>()?;
+    let mut fields: Vec<arrow_schema::Field> = listing.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
+    let mut cols: Vec<arrow_array::ArrayRef> = listing.columns().to_vec();
+    if let Ok(i) = listing.schema().index_of("blake3") {
+        fields.remove(i);
+        cols.remove(i);
+    }
+    fields.push(arrow_schema::Field::new("blake3", arrow_schema::DataType::Utf8, false));
+    cols.push(Arc::new(StringArray::from(hashes)));
+    RecordBatch::try_new(Arc::new(arrow_schema::Schema::new(fields)), cols).map_err(|e| e.to_string())
+}
+
+/// The listing remembered under `stamp_key`, if every file in it is still in place
+/// with the content it had when the sink wrote it.
+fn sink_stamp_hit(cache: &Cache, stamp_key: &str, port: &str) -> Option<RecordBatch> {
+    use arrow_array::{Array, StringArray};
+    let Lookup::Hit(m) = cache.lookup(stamp_key) else {
+        return None;
+    };
+    let listing = cache.load(&m, port).ok()?;
+    let col = |n: &str| listing.column_by_name(n).and_then(|c| c.as_any().downcast_ref::<StringArray>().cloned());
+    let (paths, hashes) = (col("path")?, col("blake3")?);
+    let unchanged = (0..paths.len()).all(|i| file_hash(paths.value(i)).as_deref() == Some(hashes.value(i)));
+    unchanged.then_some(listing)
+}
+
 /// Runs a sink: whole inputs, no cache, outputs kept in memory.
 #[allow(clippy::too_many_arguments)]
 fn run_sink(
@@ -823,6 +916,37 @@ fn run_sink(
     pool: &rayon::ThreadPool,
     t0: Instant,
 ) -> Result<NodeDone, String> {
+    let key = plan.units.first().map(|u| u.key.clone()).unwrap_or_default();
+    let stamp_key = node.op.sink_files().map(|port| {
+        let mut h = KeyHasher::new("sink-stamp");
+        h.str(&key);
+        h.str(port);
+        h.finish_hex()
+    });
+    if let (Some(port), Some(sk)) = (node.op.sink_files(), &stamp_key) {
+        if let Some(listing) = sink_stamp_hit(cache, sk, port) {
+            emit(Event {
+                node: node.id.clone(),
+                partition: None,
+                outcome: Outcome::Cached,
+                reason: Some("the files it wrote for these inputs are in place, unchanged".into()),
+                wall_ms: t0.elapsed().as_millis() as u64,
+            });
+            let ports = memory_ports(node, &key, &BTreeMap::from([(port.to_string(), listing)]));
+            let mut record = NodeRecord::finished(
+                node,
+                &plan_keys(plan),
+                &plan.params_hash,
+                &plan.input_keys,
+                &[],
+                t0.elapsed().as_millis() as u64,
+                0,
+                false,
+            );
+            record.rows = ports.iter().filter_map(|p| p.loaded.get()).map(|b| b.num_rows() as u64).sum();
+            return Ok(NodeDone { ports, record });
+        }
+    }
     let mut tables = BTreeMap::new();
     for (port, st) in inputs {
         tables.insert(port.clone(), st.load(cache).map_err(|e| format!("input `{port}`: {e}"))?);
@@ -831,8 +955,17 @@ fn run_sink(
     let node_id = node.id.clone();
     let frac = move |f: f64| progress.progress(&node_id, f);
     let ctx = RunCtx { node: &node.id, params: &node.params, threads, partition: None, progress: &frac };
-    let outputs = run_guarded(node, &ctx, &inputs_v, pool)
+    let mut outputs = run_guarded(node, &ctx, &inputs_v, pool)
         .map_err(|e| format!("node `{}` (op `{}`) failed: {}", node.id, node.op.name(), e.message))?;
+    if let (Some(port), Some(sk)) = (node.op.sink_files(), &stamp_key) {
+        if let Some(listing) = outputs.get(port) {
+            let stamped = stamp_listing(listing)
+                .map_err(|e| format!("node `{}` (op `{}`): output `{port}`: {e}", node.id, node.op.name()))?;
+            // A stamp that cannot be stored only costs a rerun next time.
+            let _ = cache.store(sk, node.op.name(), &node.id, None, &[(port.to_string(), &stamped, None)], 0);
+            outputs.insert(port.to_string(), stamped);
+        }
+    }
     check_outputs(node, registry, &node.id, &outputs)?;
     let ms = t0.elapsed().as_millis() as u64;
     emit(Event {
@@ -842,24 +975,7 @@ fn run_sink(
         reason: Some("writes files (sinks always run)".into()),
         wall_ms: ms,
     });
-    let key = plan.units.first().map(|u| u.key.clone()).unwrap_or_default();
-    let ports: Vec<Arc<PortState>> = node
-        .output_decls
-        .iter()
-        .map(|d| {
-            let st = PortState {
-                port: d.name.clone(),
-                source: Source::Memory,
-                whole_key: key.clone(),
-                digests: None,
-                loaded: OnceLock::new(),
-            };
-            if let Some(b) = outputs.get(&d.name) {
-                let _ = st.loaded.set(Arc::new(b.clone()));
-            }
-            Arc::new(st)
-        })
-        .collect();
+    let ports = memory_ports(node, &key, &outputs);
     let mut record =
         NodeRecord::finished(node, &plan_keys(plan), &plan.params_hash, &plan.input_keys, &[], ms, ms, true);
     record.rows = outputs.values().map(|b| b.num_rows() as u64).sum();

@@ -510,6 +510,15 @@ pub trait Op: Send + Sync + 'static {
     fn sink(&self) -> bool {
         false
     }
+    /// For a sink: the output port listing the files it wrote, in a Utf8 column
+    /// `path`. When a sink names one, the engine remembers the listing and every
+    /// file's blake3 under the sink's key, and on a later run with the same key skips
+    /// the sink if every listed file is still there with the same content (a deleted
+    /// or edited file makes it run again). `None` (the default): the sink runs on
+    /// every run.
+    fn sink_files(&self) -> Option<&'static str> {
+        None
+    }
     /// Checks beyond the declared types (relations between parameters, say);
     /// each problem as (parameter name, message).
     fn check(&self, params: &Params) -> Vec<(String, String)> {

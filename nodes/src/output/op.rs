@@ -108,6 +108,9 @@ impl Op for ExportMesh {
     fn sink(&self) -> bool {
         true
     }
+    fn sink_files(&self) -> Option<&'static str> {
+        Some("files")
+    }
     fn run(&self, ctx: &RunCtx<'_>, inputs: &Inputs) -> Result<Outputs, OpError> {
         let dir = ctx.params.path("path")?;
         let formats: Vec<String> = ctx
@@ -228,6 +231,9 @@ impl Op for RenderSheet {
     }
     fn sink(&self) -> bool {
         true
+    }
+    fn sink_files(&self) -> Option<&'static str> {
+        Some("files")
     }
     fn run(&self, ctx: &RunCtx<'_>, inputs: &Inputs) -> Result<Outputs, OpError> {
         let path = ctx.params.path("path")?;
@@ -374,6 +380,9 @@ impl Op for PlotEmbedding {
     fn sink(&self) -> bool {
         true
     }
+    fn sink_files(&self) -> Option<&'static str> {
+        Some("files")
+    }
     fn run(&self, ctx: &RunCtx<'_>, inputs: &Inputs) -> Result<Outputs, OpError> {
         let path = ctx.params.path("path")?;
         let only = ctx.params.str("subject")?;
@@ -465,6 +474,9 @@ impl Op for PlotStyles {
     }
     fn sink(&self) -> bool {
         true
+    }
+    fn sink_files(&self) -> Option<&'static str> {
+        Some("files")
     }
     fn run(&self, ctx: &RunCtx<'_>, inputs: &Inputs) -> Result<Outputs, OpError> {
         let path = ctx.params.path("path")?;
