@@ -12,6 +12,10 @@ pub fn op_markdown(reg: &Registry, name: &str) -> Option<String> {
         "Implementation version {}. {}\n\n",
         op.version(),
         match op.partition() {
+            _ if op.finisher() => {
+                "A finisher: takes no inputs, runs after every other node of the run, on every run (never cached), \
+                 and reads the run's records and tables itself."
+            }
             Partition::Whole => "Runs once over all subjects.",
             Partition::PerSubject => "Runs once per subject; each subject is cached on its own.",
         }

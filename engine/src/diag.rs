@@ -102,6 +102,10 @@ pub enum DiagKind {
     BadExpect,
     /// A `--set` override that does not parse or names nothing.
     BadOverride,
+    /// A finisher (a run-level sink such as `report`) wired like an ordinary node: an
+    /// input connected to it, its output taken as another node's input, or a finisher
+    /// op that declares input ports.
+    Finisher,
 }
 
 impl DiagKind {
@@ -123,6 +127,7 @@ impl DiagKind {
             DiagKind::BadExport => "bad-export",
             DiagKind::BadExpect => "bad-expect",
             DiagKind::BadOverride => "bad-override",
+            DiagKind::Finisher => "finisher",
         }
     }
 }

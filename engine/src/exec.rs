@@ -142,6 +142,91 @@ impl Outputs {
     }
 }
 
+/// What a finisher sees of its run (see [`Op::finisher`](crate::op::Op::finisher)):
+/// the run's header, the record of every node that finished before it, and read
+/// access to their output tables. Nothing in it can change the run.
+#[derive(Debug)]
+pub struct RunView {
+    /// `[graph] name`, or the file stem.
+    pub graph: String,
+    /// The main graph file, as given.
+    pub graph_path: PathBuf,
+    /// Hash of the checked graph.
+    pub graph_hash: String,
+    /// Start of the run, UTC, ISO 8601 (as in the run record).
+    pub started: String,
+    /// Wall time from the start of the run to the start of this finisher, ms.
+    pub elapsed_ms: u64,
+    /// Threads of the run (`--threads`).
+    pub threads: usize,
+    /// The faceflow version running.
+    pub faceflow_version: String,
+    /// Every node that finished before this finisher, in the graph's topological order
+    /// (ordinary nodes first, then the finishers that ran before this one).
+    pub nodes: Vec<NodeView>,
+    outputs: Outputs,
+}
+
+/// One node as a finisher sees it: its definition and what happened to it.
+#[derive(Debug, Clone)]
+pub struct NodeView {
+    /// Node id.
+    pub id: String,
+    /// Op name.
+    pub op: String,
+    /// The validated parameters, defaults filled in (paths as written, relative to the
+    /// graph file's folder).
+    pub params: toml::Table,
+    /// Declared output ports, in order.
+    pub outputs: Vec<String>,
+    /// Whether the op is a sink (writes files; outputs kept in memory).
+    pub sink: bool,
+    /// Whether the op is a finisher.
+    pub finisher: bool,
+    /// Cached, computed, failed or skipped.
+    pub outcome: Outcome,
+    /// Subjects it ran for (per-subject ops; 0 otherwise).
+    pub partitions: usize,
+    /// Wall time in this run, ms.
+    pub wall_ms: u64,
+    /// Time spent computing, ms (zero when cached).
+    pub compute_ms: u64,
+    /// Rows over all output ports.
+    pub rows: u64,
+    /// Bytes over all output ports (as stored in the cache; zero for sinks).
+    pub bytes: u64,
+    /// Error message, for failed and skipped nodes.
+    pub error: Option<String>,
+}
+
+impl RunView {
+    /// A node by id.
+    pub fn node(&self, id: &str) -> Option<&NodeView> {
+        self.nodes.iter().find(|n| n.id == id)
+    }
+
+    /// The table a finished node produced on `port`: read (and checksum-verified) from
+    /// the cache, or a sink's in-memory listing. An error for a failed or skipped node
+    /// and for a port the node does not have.
+    pub fn table(&self, node: &str, port: &str) -> Result<Arc<RecordBatch>, String> {
+        if let Some(n) = self.node(node) {
+            if matches!(n.outcome, Outcome::Failed | Outcome::Skipped) {
+                return Err(format!("node `{node}` {} in this run: it has no outputs", outcome_word(n.outcome)));
+            }
+        }
+        self.outputs.get(node, port)
+    }
+}
+
+fn outcome_word(o: Outcome) -> &'static str {
+    match o {
+        Outcome::Cached => "was cached",
+        Outcome::Computed => "was computed",
+        Outcome::Failed => "failed",
+        Outcome::Skipped => "was skipped",
+    }
+}
+
 impl std::fmt::Debug for Cache {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "Cache({})", self.root().display())
@@ -260,7 +345,10 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
     let mut failures = Vec::new();
     let mut corrupt_all = Vec::new();
     let mut failed = vec![false; n];
-    let mut ready: BTreeSet<usize> = (0..n).filter(|&i| waiting[i] == 0).collect();
+    // Finishers have no inputs and no dependents (the graph checks both); they run
+    // after the scheduler below has finished every other node.
+    let finisher: Vec<bool> = graph.nodes.iter().map(|nd| nd.op.finisher()).collect();
+    let mut ready: BTreeSet<usize> = (0..n).filter(|&i| waiting[i] == 0 && !finisher[i]).collect();
     let mut to_launch: Vec<(usize, Plan)> = Vec::new();
     let mut used_threads = 0usize;
     let mut running: BTreeMap<usize, usize> = BTreeMap::new();
@@ -425,15 +513,44 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
         }
     });
 
-    // Exports.
-    let mut outputs = Outputs { cache: Some(opts.cache.clone()), ports: BTreeMap::new() };
-    for (i, node) in graph.nodes.iter().enumerate() {
-        if let Some(ports) = states[i].get() {
-            for p in ports {
-                outputs.ports.insert((node.id.clone(), p.port.clone()), Arc::clone(p));
+    // Finishers, one at a time, in graph order, each with every thread of the run.
+    for i in (0..n).filter(|&i| finisher[i]) {
+        let node = &graph.nodes[i];
+        let view = RunView {
+            graph: graph.name.clone(),
+            graph_path: graph.path.clone(),
+            graph_hash: graph.hash.clone(),
+            started: crate::record::iso8601(started_wall),
+            elapsed_ms: started.elapsed().as_millis() as u64,
+            threads,
+            faceflow_version: env!("CARGO_PKG_VERSION").to_string(),
+            nodes: (0..n).filter_map(|j| records[j].as_ref().map(|r| node_view(&graph.nodes[j], r))).collect(),
+            outputs: collect_outputs(graph, &states, &opts.cache),
+        };
+        let res = plan_node(node, &BTreeMap::new())
+            .and_then(|plan| run_finisher(node, registry, &plan, &opts.cache, threads, opts.progress, &emit, &view));
+        match res {
+            Ok(done) => {
+                records[i] = Some(done.record);
+                let _ = states[i].set(done.ports);
+            }
+            Err(msg) => {
+                failed[i] = true;
+                emit(Event {
+                    node: node.id.clone(),
+                    partition: None,
+                    outcome: Outcome::Failed,
+                    reason: Some(msg.clone()),
+                    wall_ms: 0,
+                });
+                failures.push((node.id.clone(), msg.clone()));
+                records[i] = Some(NodeRecord::failed(node, msg));
             }
         }
     }
+
+    // Exports.
+    let outputs = collect_outputs(graph, &states, &opts.cache);
     let mut exported = Vec::new();
     if opts.exports {
         for ex in &graph.exports {
@@ -459,6 +576,37 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
     );
     let record_path = opts.runs_dir.as_ref().and_then(|dir| record.write(dir).ok());
     RunReport { events, record, record_path, failures, corrupt: corrupt_all, outputs }
+}
+
+/// Read access to the outputs of every node that has finished so far.
+fn collect_outputs(graph: &Graph, states: &[OnceLock<Vec<Arc<PortState>>>], cache: &Cache) -> Outputs {
+    let mut outputs = Outputs { cache: Some(cache.clone()), ports: BTreeMap::new() };
+    for (i, node) in graph.nodes.iter().enumerate() {
+        if let Some(ports) = states[i].get() {
+            for p in ports {
+                outputs.ports.insert((node.id.clone(), p.port.clone()), Arc::clone(p));
+            }
+        }
+    }
+    outputs
+}
+
+fn node_view(node: &Node, r: &NodeRecord) -> NodeView {
+    NodeView {
+        id: node.id.clone(),
+        op: node.op.name().to_string(),
+        params: node.params.values().clone(),
+        outputs: node.output_decls.iter().map(|d| d.name.clone()).collect(),
+        sink: node.op.sink(),
+        finisher: node.op.finisher(),
+        outcome: r.outcome,
+        partitions: r.partitions.len(),
+        wall_ms: r.wall_ms,
+        compute_ms: r.compute_ms,
+        rows: r.rows,
+        bytes: r.bytes,
+        error: r.error.clone(),
+    }
 }
 
 fn input_states(graph: &Graph, i: usize, states: &[OnceLock<Vec<Arc<PortState>>>]) -> BTreeMap<String, Arc<PortState>> {
@@ -658,7 +806,7 @@ fn compute_node(
     let todo = plan.units.len();
     progress.started(&node.id, todo);
     if node.op.sink() {
-        return run_sink(node, registry, plan, inputs, cache, threads, progress, emit, &pool, t0);
+        return run_sink(node, registry, plan, inputs, cache, threads, progress, emit, &pool, t0, None);
     }
     let mut manifests = Vec::with_capacity(todo);
     let mut computed_ms = 0;
@@ -702,6 +850,7 @@ fn compute_node(
             threads,
             partition: unit.subject.as_deref(),
             progress: &frac,
+            run: None,
         };
         let result = run_guarded(node, &ctx, &inputs_v, &pool);
         let outputs = match result {
@@ -809,6 +958,29 @@ fn run_guarded(
     })
 }
 
+/// Runs a finisher: like a sink without inputs, with a view of the run.
+#[allow(clippy::too_many_arguments)]
+fn run_finisher(
+    node: &Node,
+    registry: &Registry,
+    plan: &Plan,
+    cache: &Cache,
+    threads: usize,
+    progress: &dyn Progress,
+    emit: &(dyn Fn(Event) + Sync),
+    view: &RunView,
+) -> Result<NodeDone, String> {
+    let _span = tracing::info_span!("node", id = %node.id, op = node.op.name()).entered();
+    let t0 = Instant::now();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("faceflow-{i}"))
+        .build()
+        .map_err(|e| format!("cannot start threads: {e}"))?;
+    progress.started(&node.id, 1);
+    run_sink(node, registry, plan, &BTreeMap::new(), cache, threads, progress, emit, &pool, t0, Some(view))
+}
+
 /// Runs a sink: whole inputs, no cache, outputs kept in memory.
 #[allow(clippy::too_many_arguments)]
 fn run_sink(
@@ -822,6 +994,7 @@ fn run_sink(
     emit: &(dyn Fn(Event) + Sync),
     pool: &rayon::ThreadPool,
     t0: Instant,
+    run: Option<&RunView>,
 ) -> Result<NodeDone, String> {
     let mut tables = BTreeMap::new();
     for (port, st) in inputs {
@@ -830,7 +1003,7 @@ fn run_sink(
     let inputs_v = Inputs::new(tables);
     let node_id = node.id.clone();
     let frac = move |f: f64| progress.progress(&node_id, f);
-    let ctx = RunCtx { node: &node.id, params: &node.params, threads, partition: None, progress: &frac };
+    let ctx = RunCtx { node: &node.id, params: &node.params, threads, partition: None, progress: &frac, run };
     let outputs = run_guarded(node, &ctx, &inputs_v, pool)
         .map_err(|e| format!("node `{}` (op `{}`) failed: {}", node.id, node.op.name(), e.message))?;
     check_outputs(node, registry, &node.id, &outputs)?;
@@ -839,7 +1012,14 @@ fn run_sink(
         node: node.id.clone(),
         partition: None,
         outcome: Outcome::Computed,
-        reason: Some("writes files (sinks always run)".into()),
+        reason: Some(
+            if run.is_some() {
+                "finisher (runs after every other node, on every run)"
+            } else {
+                "writes files (sinks always run)"
+            }
+            .into(),
+        ),
         wall_ms: ms,
     });
     let key = plan.units.first().map(|u| u.key.clone()).unwrap_or_default();

@@ -450,7 +450,22 @@ impl Loader {
             // Static declarations stand in when the node's parameters did not check out.
             let fallback = n.op.as_ref().and_then(|(o, _)| reg.op(o)).map(|o| o.inputs());
             let decls = resolved[i].as_ref().map(|r| &r.2).or(fallback.as_ref());
+            let is_finisher =
+                |id: Option<&(String, Location)>| id.and_then(|(o, _)| reg.op(o)).is_some_and(|o| o.finisher());
             for (port, from, kl, l) in &n.inputs {
+                if is_finisher(n.op.as_ref()) {
+                    self.diag(
+                        DiagKind::Finisher,
+                        kl.clone(),
+                        format!(
+                            "node `{}` (op `{}`) is a finisher: it runs after every other node and reads their \
+                             outputs itself, so it takes no inputs; remove `{port}` from `in`",
+                            n.id,
+                            n.op.as_ref().map(|o| o.0.as_str()).unwrap_or("?"),
+                        ),
+                    );
+                    continue;
+                }
                 if let Some(decls) = decls {
                     if !decls.iter().any(|d| &d.name == port) {
                         let valid: Vec<&str> = decls.iter().map(|d| d.name.as_str()).collect();
@@ -484,6 +499,19 @@ impl Loader {
                     );
                     continue;
                 };
+                if is_finisher(defs.nodes[j].op.as_ref()) {
+                    self.diag(
+                        DiagKind::Finisher,
+                        l.clone(),
+                        format!(
+                            "input `{port}` of node `{}` takes `{from}`, an output of the finisher `{src_id}` (op `{}`), \
+                             which runs after every other node; export it with [[export]] instead",
+                            n.id,
+                            defs.nodes[j].op.as_ref().map(|o| o.0.as_str()).unwrap_or("?"),
+                        ),
+                    );
+                    continue;
+                }
                 edges.push((j, i));
                 wiring[i].insert(port.clone(), (j, src_port.to_string()));
                 let (Some(dst), Some(srcr)) = (&resolved[i], &resolved[j]) else {
@@ -620,7 +648,10 @@ impl Loader {
             return None;
         }
 
-        // Lower in topological order.
+        // Lower in topological order, finishers last (they have neither inputs nor
+        // dependents, so this is still a topological order; ties stay by id).
+        let mut order = order;
+        order.sort_by_key(|&i| resolved[i].as_ref().is_some_and(|r| r.0.finisher()));
         let mut new_index = vec![0usize; defs.nodes.len()];
         for (pos, &i) in order.iter().enumerate() {
             new_index[i] = pos;
@@ -837,6 +868,20 @@ impl Loader {
                 return None;
             }
         };
+        if op.finisher() && !ins.is_empty() {
+            let names: Vec<&str> = ins.iter().map(|d| d.name.as_str()).collect();
+            self.diag(
+                DiagKind::Finisher,
+                op_loc.clone(),
+                format!(
+                    "op `{op_name}` of node `{}` is a finisher but declares input ports ({}): a finisher takes no \
+                     inputs, it reads the run's outputs after every other node (a bug in the op)",
+                    n.id,
+                    names.join(", ")
+                ),
+            );
+            return None;
+        }
         for d in ins.iter().chain(outs.iter()) {
             if reg.kind(&d.kind).is_none() {
                 let near = nearest(&d.kind, reg.kinds().map(|k| k.name));

@@ -20,7 +20,7 @@ pub mod table;
 
 pub use cache::Cache;
 pub use diag::{DiagKind, Diagnostic, Diagnostics};
-pub use exec::{run, Event, Outcome, Progress, Quiet, RunOptions, RunReport};
+pub use exec::{run, Event, NodeView, Outcome, Progress, Quiet, RunOptions, RunReport, RunView};
 pub use graph::{load, Graph, LoadOptions};
 pub use op::{
     ColType, ColumnSpec, ExtraColumns, Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Params, Partition, PathRole,

@@ -463,6 +463,9 @@ pub struct RunCtx<'a> {
     pub partition: Option<&'a str>,
     /// Where to report progress in [0, 1].
     pub progress: &'a (dyn Fn(f64) + Sync),
+    /// Finishers only (see [`Op::finisher`]): a read-only view of the run so far, every
+    /// other node's record and outputs. `None` for every other op.
+    pub run: Option<&'a crate::exec::RunView>,
 }
 
 impl RunCtx<'_> {
@@ -508,6 +511,17 @@ pub trait Op: Send + Sync + 'static {
     /// available, so deleted output files come back. Their output tables (a listing of
     /// what they wrote) live only in memory for the run.
     fn sink(&self) -> bool {
+        false
+    }
+    /// Whether the op is a *finisher*: a run-level sink such as a report. A finisher
+    /// declares no input ports and no node may take its outputs as inputs (both are
+    /// graph errors). The engine runs it after every other node of the run has
+    /// finished (computed, cached, failed or skipped), one finisher at a time with all
+    /// the run's threads, never caches it (its outputs live in memory, like a sink's),
+    /// and hands it a [`RunView`](crate::exec::RunView) in [`RunCtx::run`]: the
+    /// record of every node that finished before it and read access to their tables.
+    /// A finisher runs on every run, also when everything else was cached.
+    fn finisher(&self) -> bool {
         false
     }
     /// Checks beyond the declared types (relations between parameters, say);
