@@ -326,3 +326,20 @@ fn the_generic_model_passes_the_manifold_check_at_both_levels() {
     faceflow_nodes::io::check_manifold(&m.coarse.triangles, "coarse_faces").unwrap();
     faceflow_nodes::io::check_manifold(&m.fine.triangles, "fine_faces").unwrap();
 }
+
+// ---------------------------------------------------------------------------------
+// Outputs.
+
+#[test]
+fn a_report_path_inside_an_existing_file_fails_naming_the_node() {
+    // `blocker` is a file, so the folder `blocker/` for the report cannot be created.
+    // The other nodes still run and are cached.
+    let (code, text) = run_graph(
+        &[("blocker", b"not a folder")],
+        "[nodes.gen]\nop = \"table.synthetic\"\n[nodes.page]\nop = \"report\"\npath = \"blocker/run.html\"\n",
+    );
+    assert_eq!(code, 1, "{text}");
+    assert!(text.contains("node `page` (op `report`) failed: cannot create folder"), "{text}");
+    assert!(text.contains("blocker"), "{text}");
+    assert!(text.contains("gen: computed"), "{text}");
+}

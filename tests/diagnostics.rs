@@ -99,6 +99,11 @@ fn malformed_exports() {
 }
 
 #[test]
+fn a_finisher_wired_like_an_ordinary_node() {
+    check("finisher", "finisher");
+}
+
+#[test]
 fn every_problem_is_reported_at_once() {
     let out = faceflow().args(["check", "tests/bad-graphs/many.toml"]).output().unwrap();
     let text = String::from_utf8_lossy(&out.stderr);

@@ -46,6 +46,7 @@ pub fn all() -> Vec<Arc<dyn Op>> {
         Arc::new(output::op::PlotEmbedding),
         Arc::new(output::op::PlotStyles),
         Arc::new(output::op::RenderSheet),
+        Arc::new(output::report::Report),
         Arc::new(capture::op::SaveCapture),
         Arc::new(learn::op::StyleSvd),
         Arc::new(synth::capture_op::SynthCapture),

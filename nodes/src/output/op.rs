@@ -10,7 +10,7 @@ use super::kernel::plot::{bar_chart, plot3d, BarGroup, Plot3dParams, PlotParams,
 use super::kernel::raster::{contact_sheet, encode_png, render_tiles, Camera, Pose, RenderParams, SheetParams};
 use crate::io;
 
-fn write_file(path: &Path, bytes: &[u8]) -> Result<(), OpError> {
+pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), OpError> {
     if let Some(parent) = path.parent() {
         std::fs::create_dir_all(parent)
             .map_err(|e| OpError::new(format!("cannot create folder {}: {e}", parent.display())))?;
@@ -21,7 +21,7 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<(), OpError> {
     std::fs::rename(&tmp, path).map_err(|e| OpError::new(format!("cannot write {}: {e}", path.display())))
 }
 
-fn listing(files: &[(String, PathBuf, usize)]) -> Outputs {
+pub(crate) fn listing(files: &[(String, PathBuf, usize)]) -> Outputs {
     Outputs::from([(
         "files".into(),
         io::table(vec![
@@ -32,7 +32,7 @@ fn listing(files: &[(String, PathBuf, usize)]) -> Outputs {
     )])
 }
 
-fn files_port() -> Vec<PortDecl> {
+pub(crate) fn files_port() -> Vec<PortDecl> {
     vec![PortDecl::new("files", "table", "the files written: subject, path, bytes")]
 }
 
