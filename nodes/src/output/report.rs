@@ -40,7 +40,7 @@ impl Op for Report {
          each output table summarised per subject (when it has a `subject` column, plus all subjects together) with \
          mean, median, 95th percentile and max of every float column and also the sum of every integer count column \
          (integer columns other than frame, image, vertex, index), non-finite values left out and counted, then \
-         every row in a collapsible table; failed and skipped eval nodes with their error; Figures: every PNG file \
+         every row in a collapsible table (an empty table is flagged); failed and skipped eval nodes with their error; Figures: every PNG file \
          listed by a sink of this run, captioned with the node id and its `title` parameter (a missing file is \
          noted); Parameters: every node's op, outcome and parameters (TOML); Timings: every node's outcome, wall \
          and compute milliseconds, rows and bytes in topological order, with totals. Percentiles interpolate \
@@ -291,12 +291,16 @@ fn eval_table(h: &mut String, node: &str, port: &str, b: &RecordBatch) {
     let subjects: Option<Vec<String>> = b
         .column_by_name("subject")
         .and_then(|c| c.as_string_opt::<i32>().map(|a| (0..a.len()).map(|i| a.value(i).to_string()).collect()));
+    if b.num_rows() == 0 {
+        h.push_str("<p class=\"error\">The table is empty: nothing was measured.</p>\n");
+        return;
+    }
     let _ = writeln!(h, "<p>{} rows.</p>", b.num_rows());
     let cols = numeric_columns(b);
     if cols.is_empty() {
         h.push_str("<p class=\"note\">No numeric column to summarise.</p>\n");
     } else {
-        // Groups: each subject in order of appearance... sorted, then all together.
+        // Groups: each subject (sorted), then all together when there are several.
         let mut groups: Vec<(String, Vec<usize>)> = Vec::new();
         match &subjects {
             Some(s) => {
@@ -612,6 +616,55 @@ mod tests {
         assert!((s.p95 - 4.7).abs() < 1e-12, "{}", s.p95);
         assert_eq!((s.max, s.sum), (5.0, 11.0));
         assert!(stats(&[]).mean.is_nan());
+    }
+
+    fn table(cols: Vec<(&str, arrow_array::ArrayRef)>) -> RecordBatch {
+        RecordBatch::try_from_iter(cols).unwrap()
+    }
+
+    #[test]
+    fn eval_tables_are_summarised_per_subject_with_sums_of_counts_only() {
+        use arrow_array::{Float64Array, StringArray, UInt32Array};
+        use std::sync::Arc;
+        let b = table(vec![
+            ("subject", Arc::new(StringArray::from(vec!["b", "a", "b", "a"]))),
+            ("frame", Arc::new(UInt32Array::from(vec![0, 0, 1, 1]))),
+            ("points", Arc::new(UInt32Array::from(vec![10, 20, 30, 40]))),
+            ("rms_mm", Arc::new(Float64Array::from(vec![1.0, 2.0, f64::NAN, 4.0]))),
+        ]);
+        let mut h = String::new();
+        eval_table(&mut h, "ev<1>", "errors", &b);
+        assert!(h.contains("data-node=\"ev&lt;1&gt;\""));
+        // Subjects sorted, then all of them; `frame` is a key, not summarised.
+        let pos = |k: &str| h.find(&format!("data-subject=\"{k}\"")).unwrap_or_else(|| panic!("{k}"));
+        assert!(pos("a") < pos("b") && pos("b") < pos("(all subjects)"));
+        assert!(!h.contains("data-column=\"frame\""));
+        let row = |s: &str, c: &str| {
+            let k = format!("<tr data-subject=\"{s}\" data-column=\"{c}\">");
+            let i = h.find(&k).unwrap();
+            h[i..i + h[i..].find("</tr>").unwrap()].to_string()
+        };
+        assert!(row("a", "points").contains("data-stat=\"sum\" data-v=\"60\""));
+        assert!(row("a", "points").contains("data-stat=\"mean\" data-v=\"30\""));
+        assert!(!row("a", "rms_mm").contains("data-stat=\"sum\""), "no sum of a measure");
+        // b's NaN is left out and counted.
+        assert!(row("b", "rms_mm").contains("<td>1 <span class=\"note\">(+1 non-finite)</span></td>"));
+        assert!(row("b", "rms_mm").contains("data-stat=\"mean\" data-v=\"1\""));
+        assert!(row("(all subjects)", "rms_mm").contains("data-stat=\"max\" data-v=\"4\""));
+        assert!(h.contains("<details><summary>all 4 rows</summary>"));
+    }
+
+    #[test]
+    fn an_empty_eval_table_says_so_and_a_table_without_subjects_is_one_group() {
+        use arrow_array::Float64Array;
+        use std::sync::Arc;
+        let mut h = String::new();
+        eval_table(&mut h, "e", "p", &table(vec![("x", Arc::new(Float64Array::from(Vec::<f64>::new())))]));
+        assert!(h.contains("The table is empty: nothing was measured."));
+        let mut h = String::new();
+        eval_table(&mut h, "e", "p", &table(vec![("x", Arc::new(Float64Array::from(vec![1.0, 3.0])))]));
+        assert!(h.contains("<tr data-subject=\"(all rows)\" data-column=\"x\">"));
+        assert!(h.contains("data-stat=\"median\" data-v=\"2\""));
     }
 
     #[test]
