@@ -7,7 +7,9 @@ pub fn to_dot(g: &Graph) -> String {
     let mut s =
         format!("digraph \"{}\" {{\n  rankdir=LR;\n  node [shape=box, fontname=\"Helvetica\"];\n", esc(&g.name));
     for n in &g.nodes {
-        s.push_str(&format!("  \"{}\" [label=\"{}\\n{}\"];\n", esc(&n.id), esc(&n.id), esc(n.op.name())));
+        // Finishers have no edges (they read the whole run after it): drawn dashed.
+        let style = if n.op.finisher() { ", style=dashed" } else { "" };
+        s.push_str(&format!("  \"{}\" [label=\"{}\\n{}\"{style}];\n", esc(&n.id), esc(&n.id), esc(n.op.name())));
     }
     for n in &g.nodes {
         for (port, (j, sp)) in &n.inputs {
@@ -29,7 +31,9 @@ pub fn to_mermaid(g: &Graph) -> String {
     let id = |s: &str| s.replace(|c: char| !c.is_ascii_alphanumeric() && c != '_', "_");
     let mut s = String::from("flowchart LR\n");
     for n in &g.nodes {
-        s.push_str(&format!("  {}[\"{}<br/><i>{}</i>\"]\n", id(&n.id), n.id, n.op.name()));
+        // Finishers (no edges: they read the whole run after it) as subroutine boxes.
+        let (a, b) = if n.op.finisher() { ("[[", "]]") } else { ("[", "]") };
+        s.push_str(&format!("  {}{a}\"{}<br/><i>{}</i>\"{b}\n", id(&n.id), n.id, n.op.name()));
     }
     for n in &g.nodes {
         for (port, (j, sp)) in &n.inputs {

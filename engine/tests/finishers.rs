@@ -419,3 +419,15 @@ fn wiring_a_finisher_like_an_ordinary_node_is_a_graph_error() {
          1 problem found"
     );
 }
+
+#[test]
+fn drawings_mark_finishers_and_put_them_last() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write_graph(dir.path(), "[nodes.aaa]\nop = \"test.finish\"\n[nodes.b]\nop = \"test.source\"\n");
+    let g = load(&p, &registry(), &LoadOptions::default()).unwrap();
+    assert_eq!(g.nodes.iter().map(|n| n.id.as_str()).collect::<Vec<_>>(), ["b", "aaa"]);
+    let dot = faceflow_engine::dot::to_dot(&g);
+    assert!(dot.contains("\"aaa\" [label=\"aaa\\ntest.finish\", style=dashed];"), "{dot}");
+    assert!(dot.contains("\"b\" [label=\"b\\ntest.source\"];"), "{dot}");
+    assert!(faceflow_engine::dot::to_mermaid(&g).contains("aaa[[\"aaa<br/><i>test.finish</i>\"]]"));
+}
