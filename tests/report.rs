@@ -74,6 +74,7 @@ path = "out/embedding.png"
 op = "report"
 path = "out/report.html"
 title = "Depth <and> figures & more"
+tables = ["lle.embedding"]
 
 [[export]]
 from = "depth.errors"
@@ -167,6 +168,10 @@ fn the_report_holds_every_eval_metric_every_figure_and_every_node() {
         (0..points.len()).filter(|&i| subjects.value(i) == "s1").map(|i| u64::from(points.value(i))).sum();
     assert_eq!(summary_value(metrics, "s1", "points", "sum"), s1_points as f64);
     assert!(metrics.contains("<details><summary>all 4 rows</summary>"));
+    // A table named in `tables` is summarised the same way (one subject: no "all" rows).
+    assert!(metrics.contains("<table class=\"summary\" data-node=\"lle\" data-port=\"embedding\">"));
+    assert!(metrics.contains("<tr data-subject=\"s1\" data-column=\"x2\">"));
+    assert!(!metrics.contains("data-port=\"k\""), "only the port asked for");
 
     // Figures: one <img> per PNG written, each the file's bytes.
     let figures = section(&html, "figures");
@@ -205,6 +210,24 @@ fn the_report_holds_every_eval_metric_every_figure_and_every_node() {
     let again = std::fs::read_to_string(d.join("out/report.html")).unwrap();
     assert!(again.contains("<span class=\"cached\">5 cached</span>"), "scan, points, depth, gen, lle");
     assert_eq!(summary_value(&again, "s2", "rms_mm", "mean"), summary_value(&html, "s2", "rms_mm", "mean"));
+
+    // A name in `tables` that the run does not have fails the report, naming it; an
+    // empty one is refused before running.
+    let (code, stderr) = faceflow(d, &["run", "g.toml", "--set", "report.tables=[\"lle.embeding\"]"]);
+    assert_eq!(code, 1, "{stderr}");
+    assert!(
+        stderr.contains(
+            "node `report` (op `report`) failed: parameter `tables`: node `lle` (op `embed.lle`) has no output \
+             `embeding`; its outputs are: embedding, k"
+        ),
+        "{stderr}"
+    );
+    let (code, stderr) = faceflow(d, &["run", "g.toml", "--set", "report.tables=[\"nope\"]"]);
+    assert_eq!(code, 1, "{stderr}");
+    assert!(stderr.contains("parameter `tables`: \"nope\" names no node of this run (nodes: gen, lle, plot, scan, points, depth, sheet)"), "{stderr}");
+    let (code, stderr) = faceflow(d, &["check", "g.toml", "--set", "report.tables=[\"\"]"]);
+    assert_eq!(code, 2, "{stderr}");
+    assert!(stderr.contains("parameter `tables` of node `report` (op `report`): \"\" is not"), "{stderr}");
 }
 
 #[test]

@@ -40,7 +40,7 @@ impl Op for Report {
          each output table summarised per subject (when it has a `subject` column, plus all subjects together) with \
          mean, median, 95th percentile and max of every float column and also the sum of every integer count column \
          (integer columns other than frame, image, vertex, index), non-finite values left out and counted, then \
-         every row in a collapsible table (an empty table is flagged); failed and skipped eval nodes with their error; Figures: every PNG file \
+         every row in a collapsible table (an empty table is flagged); failed and skipped eval nodes with their error; the same for the tables named in `tables`; Figures: every PNG file \
          listed by a sink of this run, captioned with the node id and its `title` parameter (a missing file is \
          noted); Parameters: every node's op, outcome and parameters (TOML); Timings: every node's outcome, wall \
          and compute milliseconds, rows and bytes in topological order, with totals. Percentiles interpolate \
@@ -57,6 +57,14 @@ impl Op for Report {
                 "the HTML file to write (relative to the graph file)",
             ),
             ParamDecl::new("title", ParamTy::Str, "", "page title; empty: the graph name"),
+            ParamDecl::new(
+                "tables",
+                ParamTy::List(Box::new(ParamTy::Str)),
+                toml::Value::Array(Vec::new()),
+                "further tables summarised under Metrics like the eval.* ones, as \"node.port\" or \"node\" (every \
+                 output port), e.g. \"style.styles\" for style.svd's reconstruction error; a name that is not in the \
+                 run fails the report",
+            ),
         ]
     }
     fn outputs(&self) -> Vec<PortDecl> {
@@ -68,6 +76,14 @@ impl Op for Report {
     fn finisher(&self) -> bool {
         true
     }
+    fn check(&self, params: &faceflow_engine::Params) -> Vec<(String, String)> {
+        let names: Vec<String> = params.parse_one("tables").unwrap_or_default();
+        names
+            .iter()
+            .filter(|n| n.trim().is_empty() || n.starts_with('.') || n.ends_with('.'))
+            .map(|n| ("tables".to_string(), format!("\"{n}\" is not \"node\" or \"node.port\"")))
+            .collect()
+    }
     fn run(&self, ctx: &RunCtx<'_>, _inputs: &Inputs) -> Result<Outputs, OpError> {
         let view = ctx.run.ok_or_else(|| OpError::new("`report` runs only as a finisher (no view of the run)"))?;
         let path = ctx.params.path("path")?;
@@ -75,14 +91,59 @@ impl Op for Report {
             "" => view.graph.clone(),
             t => t.to_string(),
         };
-        let html = page(view, &title, &|f| ctx.progress(f));
+        let names: Vec<String> = ctx.params.parse_one("tables")?;
+        let extra = extra_tables(view, &names)?;
+        let html = page(view, &title, &extra, &|f| ctx.progress(f));
         write_file(&path, html.as_bytes())?;
         Ok(listing(&[(String::new(), path, html.len())]))
     }
 }
 
+/// The `tables` parameter resolved against the run: (node, its ports to show), in the
+/// order given; an unknown node or port is an error naming the parameter.
+fn extra_tables<'v>(view: &'v RunView, names: &[String]) -> Result<Vec<(&'v NodeView, Vec<String>)>, OpError> {
+    let mut out: Vec<(&NodeView, Vec<String>)> = Vec::new();
+    for name in names {
+        // A node id may itself contain dots: the longest id that matches wins.
+        let whole = view.node(name);
+        let split = name.rsplit_once('.').and_then(|(n, p)| view.node(n).map(|v| (v, p)));
+        let (node, ports) = match (whole, split) {
+            (Some(n), _) => (n, n.outputs.clone()),
+            (None, Some((n, p))) if n.outputs.iter().any(|o| o == p) => (n, vec![p.to_string()]),
+            (None, Some((n, p))) => {
+                return Err(OpError::new(format!(
+                    "parameter `tables`: node `{}` (op `{}`) has no output `{p}`; its outputs are: {}",
+                    n.id,
+                    n.op,
+                    n.outputs.join(", ")
+                )))
+            }
+            (None, None) => {
+                let ids: Vec<&str> = view.nodes.iter().map(|n| n.id.as_str()).collect();
+                return Err(OpError::new(format!(
+                    "parameter `tables`: \"{name}\" names no node of this run (nodes: {})",
+                    ids.join(", ")
+                )));
+            }
+        };
+        if node.finisher {
+            return Err(OpError::new(format!(
+                "parameter `tables`: `{}` is a finisher, not a table of the run",
+                node.id
+            )));
+        }
+        match out.iter_mut().find(|(n, _)| n.id == node.id) {
+            Some((_, have)) => have.extend(ports.into_iter().filter(|p| !have.contains(p)).collect::<Vec<_>>()),
+            None => out.push((node, ports)),
+        }
+    }
+    // eval.* nodes are shown anyway.
+    out.retain(|(n, _)| !n.op.starts_with("eval."));
+    Ok(out)
+}
+
 /// The whole page.
-fn page(view: &RunView, title: &str, progress: &dyn Fn(f64)) -> String {
+fn page(view: &RunView, title: &str, extra: &[(&NodeView, Vec<String>)], progress: &dyn Fn(f64)) -> String {
     let mut h = String::with_capacity(1 << 16);
     let t = esc(title);
     let _ = write!(
@@ -94,7 +155,7 @@ fn page(view: &RunView, title: &str, progress: &dyn Fn(f64)) -> String {
     );
     header(&mut h, view, &t);
     progress(0.1);
-    metrics(&mut h, view);
+    metrics(&mut h, view, extra);
     progress(0.4);
     figures(&mut h, view);
     progress(0.9);
@@ -163,13 +224,14 @@ fn header(h: &mut String, view: &RunView, title: &str) {
     );
 }
 
-fn metrics(h: &mut String, view: &RunView) {
+fn metrics(h: &mut String, view: &RunView, extra: &[(&NodeView, Vec<String>)]) {
     h.push_str("<section id=\"metrics\">\n<h2>Metrics</h2>\n");
-    let evals: Vec<&NodeView> = view.nodes.iter().filter(|n| n.op.starts_with("eval.")).collect();
+    let evals: Vec<(&NodeView, Vec<String>)> =
+        view.nodes.iter().filter(|n| n.op.starts_with("eval.")).map(|n| (n, n.outputs.clone())).collect();
     if evals.is_empty() {
         h.push_str("<p class=\"note\">No <code>eval.*</code> node in this graph.</p>\n");
     }
-    for n in evals {
+    for (n, ports) in evals.iter().map(|(n, p)| (*n, p)).chain(extra.iter().map(|(n, p)| (*n, p))) {
         let _ = writeln!(
             h,
             "<article class=\"eval\" id=\"eval-{}\">\n<h3>{} <span class=\"op\">{}</span> <span class=\"{o}\">{o}</span></h3>",
@@ -188,7 +250,7 @@ fn metrics(h: &mut String, view: &RunView) {
             h.push_str("</article>\n");
             continue;
         }
-        for port in &n.outputs {
+        for port in ports {
             let _ = writeln!(h, "<h4>{}.{}</h4>", esc(&n.id), esc(port));
             match view.table(&n.id, port) {
                 Ok(b) => eval_table(h, &n.id, port, &b),
