@@ -438,3 +438,19 @@ fn a_vertex_comparison_against_a_truth_of_another_topology() {
         "vertex correspondence needs the same vertices: truth frame 0 has 4, the sequence 5",
     );
 }
+
+// Outputs.
+
+#[test]
+fn a_report_path_inside_an_existing_file_fails_naming_the_node() {
+    // `blocker` is a file, so the folder `blocker/` for the report cannot be created.
+    // The other nodes still run and are cached.
+    let (code, text) = run_graph(
+        &[("blocker", b"not a folder")],
+        "[nodes.gen]\nop = \"table.synthetic\"\n[nodes.page]\nop = \"report\"\npath = \"blocker/run.html\"\n",
+    );
+    assert_eq!(code, 1, "{text}");
+    assert!(text.contains("node `page` (op `report`) failed: cannot create folder"), "{text}");
+    assert!(text.contains("blocker"), "{text}");
+    assert!(text.contains("gen: computed"), "{text}");
+}

@@ -12,7 +12,7 @@ use super::kernel::raster::{
 };
 use crate::io;
 
-fn write_file(path: &Path, bytes: &[u8]) -> Result<(), OpError> {
+pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), OpError> {
     if let Some(parent) = path.parent() {
         std::fs::create_dir_all(parent)
             .map_err(|e| OpError::new(format!("cannot create folder {}: {e}", parent.display())))?;
@@ -23,7 +23,7 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<(), OpError> {
     std::fs::rename(&tmp, path).map_err(|e| OpError::new(format!("cannot write {}: {e}", path.display())))
 }
 
-fn listing(files: &[(String, PathBuf, usize)]) -> Outputs {
+pub(crate) fn listing(files: &[(String, PathBuf, usize)]) -> Outputs {
     Outputs::from([(
         "files".into(),
         io::table(vec![
@@ -34,7 +34,7 @@ fn listing(files: &[(String, PathBuf, usize)]) -> Outputs {
     )])
 }
 
-fn files_port() -> Vec<PortDecl> {
+pub(crate) fn files_port() -> Vec<PortDecl> {
     vec![PortDecl::new("files", "table", "the files written: subject, path, bytes")]
 }
 
