@@ -208,7 +208,8 @@ fn the_report_holds_every_eval_metric_every_figure_and_every_node() {
     assert_eq!(code, 0, "{stderr}");
     assert!(stderr.contains("report: computed"), "{stderr}");
     let again = std::fs::read_to_string(d.join("out/report.html")).unwrap();
-    assert!(again.contains("<span class=\"cached\">5 cached</span>"), "scan, points, depth, gen, lle");
+    // The sinks count as cached too: the files they wrote are in place, unchanged.
+    assert!(again.contains("<span class=\"cached\">7 cached</span>"), "scan, points, depth, gen, lle, sheet, plot");
     assert_eq!(summary_value(&again, "s2", "rms_mm", "mean"), summary_value(&html, "s2", "rms_mm", "mean"));
 
     // A name in `tables` that the run does not have fails the report, naming it; an

@@ -816,11 +816,7 @@ fn compute_node(
 ) -> Result<NodeDone, String> {
     let _span = tracing::info_span!("node", id = %node.id, op = node.op.name()).entered();
     let t0 = Instant::now();
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .thread_name(|i| format!("faceflow-{i}"))
-        .build()
-        .map_err(|e| format!("cannot start threads: {e}"))?;
+    let pool = node_pool(threads)?;
     let todo = plan.units.len();
     progress.started(&node.id, todo);
     if node.op.sink() {
@@ -976,6 +972,15 @@ fn run_guarded(
     })
 }
 
+/// The rayon pool a node runs in: exactly its thread budget.
+fn node_pool(threads: usize) -> Result<rayon::ThreadPool, String> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("faceflow-{i}"))
+        .build()
+        .map_err(|e| format!("cannot start threads: {e}"))
+}
+
 /// A sink's outputs as in-memory port states.
 fn memory_ports(node: &Node, key: &str, outputs: &crate::op::Outputs) -> Vec<Arc<PortState>> {
     node.output_decls
@@ -1065,11 +1070,7 @@ fn run_finisher(
 ) -> Result<NodeDone, String> {
     let _span = tracing::info_span!("node", id = %node.id, op = node.op.name()).entered();
     let t0 = Instant::now();
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .thread_name(|i| format!("faceflow-{i}"))
-        .build()
-        .map_err(|e| format!("cannot start threads: {e}"))?;
+    let pool = node_pool(threads)?;
     progress.started(&node.id, 1);
     run_sink(node, registry, plan, &BTreeMap::new(), cache, threads, progress, emit, &pool, t0, Some(view))
 }
