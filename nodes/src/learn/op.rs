@@ -11,7 +11,7 @@ use faer::{Mat, MatRef};
 use super::kernel::grbf::{fit_grbf, GrbfParams, SubjectData};
 use super::kernel::lle::{lle, EigenSolver, LleParams};
 use super::kernel::model::{choose_k_by_model, ModelParams};
-use super::kernel::normalize::normalize;
+use super::kernel::normalize::{normalize, remove_rotation};
 use super::kernel::style::style_svd;
 use super::kernel::unify::{unify, Parametrisation, UnifyParams};
 use crate::io;
@@ -121,10 +121,21 @@ impl Op for Normalize {
         "Normalises each subject's tracked sequence (paper §5.2): the base geometry is frame 0; every frame has its \
          centroid (mean of all nodes) removed and is divided by the base face size (RMS distance of the base nodes from \
          their centroid). Outputs the normalised global positions (for §5.1 morphing), the displacements from the \
-         normalised base (for §5.2 transfer), and the scale and per-frame centroids so the normalisation can be undone."
+         normalised base (for §5.2 transfer), and the scale and per-frame centroids so the normalisation can be undone. \
+         With rigid = true (not in the paper) each frame's head rotation relative to frame 0 (Kabsch over all nodes) \
+         is removed first and kept in columns r00 .. r22 of `scale`, so the model sees expression only and synthesis \
+         puts the rotation back."
     }
     fn version(&self) -> u32 {
-        1
+        2
+    }
+    fn params(&self) -> Vec<ParamDecl> {
+        vec![ParamDecl::new(
+            "rigid",
+            ParamTy::Bool,
+            false,
+            "remove each frame's rigid head rotation (kept in `scale`) before normalising",
+        )]
     }
     fn inputs(&self) -> Vec<PortDecl> {
         vec![PortDecl::new("mesh", "mesh", "tracked mesh sequence (one subject per partition)")]
@@ -139,8 +150,10 @@ impl Op for Normalize {
     fn partition(&self) -> Partition {
         Partition::PerSubject
     }
-    fn run(&self, _ctx: &RunCtx<'_>, inputs: &Inputs) -> Result<Outputs, OpError> {
+    fn run(&self, ctx: &RunCtx<'_>, inputs: &Inputs) -> Result<Outputs, OpError> {
+        let rigid = ctx.params.bool("rigid")?;
         let seq = io::read_mesh(inputs.get("mesh")?, "mesh")?;
+        let mut rot: Vec<[[f64; 3]; 3]> = Vec::new();
         let mut pos_rows = Vec::new();
         let mut disp_rows = Vec::new();
         let (mut ss, mut sf, mut sc, mut cx, mut cy, mut cz) =
@@ -155,7 +168,16 @@ impl Op for Normalize {
             if let Some((f, v)) = frames.iter().find(|(_, v)| v.len() != n) {
                 return Err(OpError::new(format!("subject {s}: frame {f} has {} vertices, frame 0 has {n}", v.len())));
             }
-            let data: Vec<f64> = frames.iter().flat_map(|(_, v)| v.iter().flatten().copied()).collect();
+            let mut data: Vec<f64> = frames.iter().flat_map(|(_, v)| v.iter().flatten().copied()).collect();
+            let ident = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+            if rigid {
+                let (flat, r) = remove_rotation(&data, frames.len(), 3 * n)
+                    .map_err(|e| OpError::new(format!("subject {s}: {e}")))?;
+                data = flat;
+                rot.extend(r);
+            } else {
+                rot.extend(std::iter::repeat_n(ident, frames.len()));
+            }
             let nz = normalize(&data, frames.len(), 3 * n).map_err(|e| OpError::new(format!("subject {s}: {e}")))?;
             for (i, (f, _)) in frames.iter().enumerate() {
                 let r = i * 3 * n..(i + 1) * 3 * n;
@@ -181,6 +203,15 @@ impl Op for Normalize {
                 ("cx", io::f64s(cx)),
                 ("cy", io::f64s(cy)),
                 ("cz", io::f64s(cz)),
+                ("r00", io::f64s(rot.iter().map(|r| r[0][0]))),
+                ("r01", io::f64s(rot.iter().map(|r| r[0][1]))),
+                ("r02", io::f64s(rot.iter().map(|r| r[0][2]))),
+                ("r10", io::f64s(rot.iter().map(|r| r[1][0]))),
+                ("r11", io::f64s(rot.iter().map(|r| r[1][1]))),
+                ("r12", io::f64s(rot.iter().map(|r| r[1][2]))),
+                ("r20", io::f64s(rot.iter().map(|r| r[2][0]))),
+                ("r21", io::f64s(rot.iter().map(|r| r[2][1]))),
+                ("r22", io::f64s(rot.iter().map(|r| r[2][2]))),
             ]),
         );
         Ok(out)

@@ -104,6 +104,46 @@ pub struct Track {
     pub scale: f64,
     /// Centroid of every frame (mm), `T` entries.
     pub centroids: Vec<[f64; 3]>,
+    /// Head rotation of every frame relative to frame 0 (`normalize` with rigid =
+    /// true; identities otherwise), `T` entries or empty (= identities).
+    pub rotations: Vec<Rotation>,
+}
+
+/// A rotation matrix, row-major.
+pub type Rotation = [[f64; 3]; 3];
+
+const IDENTITY: Rotation = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+
+/// The rotation nearest to a 3 x 3 matrix (polar factor, by SVD; proper).
+fn nearest_rotation(m: Rotation) -> Rotation {
+    let a = nalgebra::Matrix3::from_fn(|i, j| m[i][j]);
+    let svd = a.svd(true, true);
+    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else {
+        return IDENTITY;
+    };
+    let mut d = nalgebra::Matrix3::identity();
+    if (u * vt).determinant() < 0.0 {
+        // Flip the axis of the smallest singular value.
+        let k = (0..3).min_by(|&i, &j| svd.singular_values[i].total_cmp(&svd.singular_values[j])).unwrap_or(2);
+        d[(k, k)] = -1.0;
+    }
+    let r = u * d * vt;
+    [0, 1, 2].map(|i| [0, 1, 2].map(|j| r[(i, j)]))
+}
+
+/// `a r1 + (1 - a) r2`, brought back to a rotation.
+pub fn blend_rotation(r1: &Rotation, r2: &Rotation, a: f64) -> Rotation {
+    if a == 1.0 {
+        return *r1;
+    }
+    if a == 0.0 {
+        return *r2;
+    }
+    nearest_rotation([0, 1, 2].map(|i| [0, 1, 2].map(|j| a * r1[i][j] + (1.0 - a) * r2[i][j])))
+}
+
+fn rotate(r: &Rotation, v: [f64; 3]) -> [f64; 3] {
+    [0, 1, 2].map(|i| r[i][0] * v[0] + r[i][1] * v[1] + r[i][2] * v[2])
 }
 
 impl Track {
@@ -118,6 +158,13 @@ impl Track {
                 what: format!("{what}: centroids (one per frame)"),
                 expected: t,
                 got: self.centroids.len(),
+            });
+        }
+        if !self.rotations.is_empty() && self.rotations.len() != t {
+            return Err(LearnError::Shape {
+                what: format!("{what}: rotations (one per frame)"),
+                expected: t,
+                got: self.rotations.len(),
             });
         }
         if !(self.scale > 0.0 && self.scale.is_finite()) {
@@ -157,6 +204,18 @@ impl Track {
     pub fn centroid_at(&self, tau: f64) -> [f64; 3] {
         let (i, j, w) = self.locate(tau);
         [0, 1, 2].map(|a| (1.0 - w) * self.centroids[i][a] + w * self.centroids[j][a])
+    }
+
+    /// Head rotation relative to frame 0 at normalised time `tau`.
+    pub fn rotation_at(&self, tau: f64) -> Rotation {
+        if self.rotations.is_empty() {
+            return IDENTITY;
+        }
+        let (i, j, w) = self.locate(tau);
+        if w == 0.0 {
+            return self.rotations[i];
+        }
+        blend_rotation(&self.rotations[j], &self.rotations[i], w)
     }
 
     /// Centroid motion since frame 0 in units of the face size, at normalised time `tau`.
@@ -240,7 +299,14 @@ pub fn morph(
             let s = a * tracks[0].scale + (1.0 - a) * tracks[1].scale;
             let (c1, c2) = (tracks[0].centroid_at(tt), tracks[1].centroid_at(tt));
             let c = [0, 1, 2].map(|k| a * c1[k] + (1.0 - a) * c2[k]);
-            q[f * d..(f + 1) * d].chunks_exact(3).map(|p| [0, 1, 2].map(|k| s * p[k] + c[k])).collect()
+            let r = blend_rotation(&tracks[0].rotation_at(tt), &tracks[1].rotation_at(tt), a);
+            q[f * d..(f + 1) * d]
+                .chunks_exact(3)
+                .map(|p| {
+                    let x = rotate(&r, [s * p[0], s * p[1], s * p[2]]);
+                    [0, 1, 2].map(|k| x[k] + c[k])
+                })
+                .collect()
         })
         .collect())
 }
@@ -277,13 +343,30 @@ pub struct Source<'a> {
 /// How a transfer places the result.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TransferParams {
-    /// Add the sources' centroid motion (in face sizes, scaled to the base's face size):
-    /// the head's travel, which `normalize` took out of the displacements.
+    /// Add the sources' head motion: the centroid travel (in face sizes, scaled to the
+    /// base's face size), which `normalize` took out of the displacements, and, when
+    /// `normalize` removed it too (rigid = true), the head rotation of the timing
+    /// subject (of the heaviest source for the copy baseline), about the base's centroid.
     pub translation: bool,
 }
 
-fn place(base: &[[f64; 3]], scale: f64, disp: &[f64], motion: [f64; 3]) -> Vec<[f64; 3]> {
-    base.iter().zip(disp.chunks_exact(3)).map(|(p, u)| [0, 1, 2].map(|k| p[k] + scale * (u[k] + motion[k]))).collect()
+/// `c + R (base - c + S u) + S m`: the displaced base, turned by the head rotation
+/// about the base's centroid `c`, moved by the head travel.
+fn place(base: &[[f64; 3]], scale: f64, disp: &[f64], motion: [f64; 3], rotation: &Rotation) -> Vec<[f64; 3]> {
+    let n = base.len() as f64;
+    let c = [0, 1, 2].map(|a| base.iter().map(|p| p[a]).sum::<f64>() / n);
+    base.iter()
+        .zip(disp.chunks_exact(3))
+        .map(|(p, u)| {
+            let x = rotate(rotation, [0, 1, 2].map(|k| p[k] - c[k] + scale * u[k]));
+            [0, 1, 2].map(|k| c[k] + x[k] + scale * motion[k])
+        })
+        .collect()
+}
+
+/// The source with the largest weight (the first of equals).
+fn heaviest<'a>(sources: &'a [Source<'a>]) -> &'a Source<'a> {
+    sources.iter().fold(&sources[0], |a, b| if b.weight.abs() > a.weight.abs() { b } else { a })
 }
 
 fn mix_motion(sources: &[Source<'_>], tt: f64) -> [f64; 3] {
@@ -350,7 +433,8 @@ pub fn transfer(
     Ok((0..t)
         .map(|f| {
             let m = if params.translation { mix_motion(sources, tau(f, t)) } else { [0.0; 3] };
-            place(base, s, &disp[f * d..(f + 1) * d], m)
+            let r = if params.translation { timing.rotation_at(tau(f, t)) } else { IDENTITY };
+            place(base, s, &disp[f * d..(f + 1) * d], m, &r)
         })
         .collect())
 }
@@ -395,7 +479,8 @@ pub fn transfer_copy(
                 }
             }
             let m = if params.translation { mix_motion(sources, tt) } else { [0.0; 3] };
-            place(base, scale, &u, m)
+            let r = if params.translation { heaviest(sources).track.rotation_at(tt) } else { IDENTITY };
+            place(base, scale, &u, m, &r)
         })
         .collect())
 }

@@ -6,7 +6,9 @@ use arrow_array::RecordBatch;
 use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Params, Partition, PortDecl, RunCtx};
 use faer::Mat;
 
-use super::kernel::{morph, tau, transfer, transfer_copy, Generator, MorphTiming, Source, Track, TransferParams};
+use super::kernel::{
+    morph, tau, transfer, transfer_copy, Generator, MorphTiming, Rotation, Source, Track, TransferParams,
+};
 use crate::io::{self, MeshFrame};
 use crate::learn::op::{by_subject, read_embedding};
 
@@ -90,8 +92,9 @@ fn read_model(inputs: &Inputs) -> Result<ModelTables, OpError> {
     Ok(ModelTables { tensor, rows, cols, centres, dim })
 }
 
-/// One subject's normalisation: face size, and the centroid of every frame.
-type Scale = (f64, Vec<(u32, [f64; 3])>);
+/// One subject's normalisation: face size, and the centroid and head rotation of
+/// every frame.
+type Scale = (f64, Vec<(u32, [f64; 3], Rotation)>);
 
 /// Per subject: face size and centroids from a `normalization` table.
 fn read_scale(batch: &RecordBatch, port: &str) -> Result<BTreeMap<String, Scale>, OpError> {
@@ -100,10 +103,21 @@ fn read_scale(batch: &RecordBatch, port: &str) -> Result<BTreeMap<String, Scale>
     let sc = io::f64_column(batch, port, "scale")?;
     let c: Vec<Vec<f64>> =
         ["cx", "cy", "cz"].iter().map(|n| io::f64_column(batch, port, n)).collect::<Result<_, _>>()?;
+    // Rotation columns r00 .. r22 (normalize with rigid = true); identities without them.
+    let names = ["r00", "r01", "r02", "r10", "r11", "r12", "r20", "r21", "r22"];
+    let rot: Option<Vec<Vec<f64>>> = if batch.column_by_name("r00").is_some() {
+        Some(names.iter().map(|n| io::f64_column(batch, port, n)).collect::<Result<_, _>>()?)
+    } else {
+        None
+    };
     let mut out: BTreeMap<String, Scale> = BTreeMap::new();
     for i in 0..s.len() {
         let e = out.entry(s[i].clone()).or_insert((sc[i], Vec::new()));
-        e.1.push((f[i], [c[0][i], c[1][i], c[2][i]]));
+        let r = match &rot {
+            Some(r) => [[r[0][i], r[1][i], r[2][i]], [r[3][i], r[4][i], r[5][i]], [r[6][i], r[7][i], r[8][i]]],
+            None => [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        };
+        e.1.push((f[i], [c[0][i], c[1][i], c[2][i]], r));
     }
     for v in out.values_mut() {
         v.1.sort_by_key(|x| x.0);
@@ -136,7 +150,12 @@ fn read_tracks(unified: Option<&RecordBatch>, scale: &RecordBatch) -> Result<BTr
             }
             None => Mat::zeros(frames.len(), 0),
         };
-        let track = Track { coords, scale: size, centroids: cs.iter().map(|x| x.1).collect() };
+        let track = Track {
+            coords,
+            scale: size,
+            centroids: cs.iter().map(|x| x.1).collect(),
+            rotations: cs.iter().map(|x| x.2).collect(),
+        };
         track.check(&format!("subject {s}")).map_err(err)?;
         out.insert(s, track);
     }
@@ -210,7 +229,7 @@ impl Op for SynthMorph {
          unless `frames` says otherwise; the other subject is read at the same normalised time."
     }
     fn version(&self) -> u32 {
-        2
+        3
     }
     fn params(&self) -> Vec<ParamDecl> {
         vec![
@@ -362,11 +381,12 @@ impl Op for SynthTransfer {
          geometry (frame 0 of every subject of `base`, in correspondence with the model: e.g. fit.initial's fit of \
          a new actor, or a tracked subject) scaled by that base's face size (RMS distance of its nodes from their \
          centroid, as normalize). With translation = true the sources' head travel (centroid motion, which \
-         normalize removed, in face sizes) is added the same way. method = \"copy\" is the naive baseline: the \
+         normalize removed, in face sizes) is added the same way, and the timing subject's head rotation when normalize \
+         removed it (rigid = true), about the base's centroid. method = \"copy\" is the naive baseline: the \
          sources' own normalised displacements copied onto the base, no model. Output subjects keep the base's name."
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn params(&self) -> Vec<ParamDecl> {
         vec![

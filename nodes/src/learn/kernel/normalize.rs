@@ -134,6 +134,50 @@ pub fn denormalize(positions: &[f64], frames: usize, dims: usize, scale: f64, ce
     Ok(out)
 }
 
+/// A rotation matrix, row-major.
+pub type Rotation = [[f64; 3]; 3];
+
+/// Removes each frame's rigid head rotation before [`normalize`]: frame `t`'s rotation
+/// `R_t` is the least-squares one (Kabsch) carrying the base frame's nodes, about their
+/// centroid, onto frame `t`'s, about its own; the frame is replaced by
+/// `c_t + R_t^T (p_t - c_t)`. Returns the de-rotated sequence and every `R_t`, so that
+/// `p_t = c_t + R_t (p'_t - c_t)` puts the rotation back. The rotation is estimated
+/// over all nodes, so an expression that moves many nodes one way biases it a little.
+pub fn remove_rotation(data: &[f64], frames: usize, dims: usize) -> Result<(Vec<f64>, Vec<Rotation>)> {
+    use crate::register::kernel::rigid::{procrustes, ScaleMode};
+    if dims == 0 || !dims.is_multiple_of(3) || data.len() != frames * dims {
+        return Err(param(format!("a sequence of {frames} frames of {dims} values cannot hold {} values", data.len())));
+    }
+    check_finite("the sequence", data)?;
+    let pts = |t: usize| -> Vec<[f64; 3]> {
+        data[t * dims..(t + 1) * dims].chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+    };
+    let base = pts(0);
+    let mut out = Vec::with_capacity(data.len());
+    let mut rots = Vec::with_capacity(frames);
+    for t in 0..frames {
+        let cur = pts(t);
+        let r = if t == 0 {
+            [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+        } else {
+            let sim = procrustes(&base, &cur, ScaleMode::Fixed)
+                .map_err(|e| degenerate(format!("frame {t}: the rigid rotation cannot be estimated: {e}")))?;
+            let m = sim.rotation;
+            [[m[(0, 0)], m[(0, 1)], m[(0, 2)]], [m[(1, 0)], m[(1, 1)], m[(1, 2)]], [m[(2, 0)], m[(2, 1)], m[(2, 2)]]]
+        };
+        let n = cur.len() as f64;
+        let c = [0, 1, 2].map(|a| cur.iter().map(|p| p[a]).sum::<f64>() / n);
+        for p in &cur {
+            let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+            for a in 0..3 {
+                out.push(c[a] + r[0][a] * d[0] + r[1][a] * d[1] + r[2][a] * d[2]);
+            }
+        }
+        rots.push(r);
+    }
+    Ok((out, rots))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -204,5 +248,35 @@ mod tests {
         assert!(normalize(&[1.0; 5], 2, 3).is_err());
         assert!(normalize(&[1.0; 6], 2, 3).is_err()); // single node: zero size
         assert!(normalize(&[f64::NAN, 0.0, 0.0, 1.0, 1.0, 1.0], 1, 6).is_err());
+    }
+
+    #[test]
+    fn rigid_rotation_is_removed_and_can_be_put_back() {
+        let (frames, nodes) = (5, 30);
+        let base = sample(1, nodes);
+        let mut d = Vec::new();
+        let mut want = Vec::new();
+        for t in 0..frames {
+            let th = 0.02 * t as f64;
+            let r = [[th.cos(), -th.sin(), 0.0], [th.sin(), th.cos(), 0.0], [0.0, 0.0, 1.0]];
+            want.push(r);
+            for v in 0..nodes {
+                let p = [base[3 * v], base[3 * v + 1], base[3 * v + 2]];
+                for a in 0..3 {
+                    d.push(r[a][0] * p[0] + r[a][1] * p[1] + r[a][2] * p[2] + 3.0 * t as f64);
+                }
+            }
+        }
+        let (flat, rots) = remove_rotation(&d, frames, 3 * nodes).unwrap();
+        let n = normalize(&flat, frames, 3 * nodes).unwrap();
+        // A rigidly moving face has no expression left.
+        assert!(n.displacements.iter().all(|x| x.abs() < 1e-12), "displacements remain");
+        for (r, w) in rots.iter().zip(&want) {
+            for a in 0..3 {
+                for b in 0..3 {
+                    assert!((r[a][b] - w[a][b]).abs() < 1e-12);
+                }
+            }
+        }
     }
 }

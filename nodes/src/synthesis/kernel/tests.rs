@@ -35,6 +35,7 @@ fn fixture(positions: bool) -> Fixture {
             coords: u.unified.clone(),
             scale: n.scale,
             centroids: n.centroids.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            rotations: Vec::new(),
         })
         .collect();
     Fixture { raw, norm, model, tracks }
@@ -223,6 +224,7 @@ fn tracks_interpolate_linearly_between_frames() {
         coords: Mat::from_fn(3, 2, |i, j| (i * 10 + j) as f64),
         scale: 2.0,
         centroids: vec![[0.0; 3], [2.0, 4.0, 6.0], [4.0, 8.0, 12.0]],
+        rotations: Vec::new(),
     };
     assert_eq!(tr.coords_at(0.0), vec![0.0, 1.0]);
     assert_eq!(tr.coords_at(1.0), vec![20.0, 21.0]);
@@ -255,4 +257,82 @@ fn bad_input_is_refused_with_a_message() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("finite"), "{e}");
+}
+
+/// The synthetic subjects with a head that turns by up to 3 degrees about the vertical
+/// axis through (0, 0, 0), learned after `normalize`'s rigid step.
+fn rotating_fixture(positions: bool) -> Fixture {
+    use crate::learn::kernel::normalize::remove_rotation;
+    let dims = 3 * NODES;
+    let raw: Vec<Vec<f64>> = FRAMES
+        .iter()
+        .enumerate()
+        .map(|(s, &t)| {
+            let mut d = subject(s, t, NODES);
+            for f in 0..t {
+                let th = (3.0f64).to_radians() * (f as f64 / t as f64 * 5.0 + s as f64).sin();
+                let (c, sn) = (th.cos(), th.sin());
+                for v in 0..NODES {
+                    let k = f * dims + 3 * v;
+                    let (x, z) = (d[k], d[k + 2]);
+                    d[k] = c * x + sn * z;
+                    d[k + 2] = -sn * x + c * z;
+                }
+            }
+            d
+        })
+        .collect();
+    let flat: Vec<(Vec<f64>, Vec<Rotation>)> =
+        raw.iter().zip(FRAMES).map(|(r, t)| remove_rotation(r, t, dims).unwrap()).collect();
+    let norm: Vec<Normalized> = flat.iter().zip(FRAMES).map(|(r, t)| normalize(&r.0, t, dims).unwrap()).collect();
+    let lp = LleParams { n_neighbors: 8, n_components: 3, ..LleParams::default() };
+    let embs: Vec<_> = norm.iter().map(|n| lle(&n.displacements, n.frames, dims, &lp).unwrap()).collect();
+    let refs: Vec<_> = embs.iter().map(|e| e.coords.as_ref()).collect();
+    let motions: Vec<&[f64]> =
+        norm.iter().map(|n| if positions { n.positions.as_slice() } else { n.displacements.as_slice() }).collect();
+    let model = learn_model(&refs, &motions, dims, &ModelParams::default()).unwrap();
+    let tracks = norm
+        .iter()
+        .zip(&model.unified.subjects)
+        .zip(&flat)
+        .map(|((n, u), f)| Track {
+            coords: u.unified.clone(),
+            scale: n.scale,
+            centroids: n.centroids.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            rotations: f.1.clone(),
+        })
+        .collect();
+    Fixture { raw, norm, model, tracks }
+}
+
+#[test]
+fn with_the_head_rotation_taken_out_and_put_back_subjects_are_reproduced() {
+    let fx = rotating_fixture(false);
+    let g = generator(&fx.model);
+    let p = TransferParams { translation: true };
+    for s in 0..3 {
+        let base = frame(&fx.raw[s], 0);
+        let src = [Source { weight: 1.0, track: &fx.tracks[s] }];
+        let out = transfer(&g, &fx.model.style.style(s), &fx.tracks[s], &src, &base, &p).unwrap();
+        let e = mean_error(&out, &fx.raw[s]);
+        assert!(e < 1e-3, "transfer onto itself, subject {s}: {e} mm");
+        let copy = transfer_copy(&[&fx.norm[s].displacements], &src, &base, FRAMES[s], &p).unwrap();
+        assert!(mean_error(&copy, &fx.raw[s]) < 1e-9, "copy onto itself, subject {s}");
+    }
+    let fx = rotating_fixture(true);
+    let g = generator(&fx.model);
+    let (b0, b1) = (fx.model.style.style(0), fx.model.style.style(1));
+    for (a, timing, s) in [(1.0, MorphTiming::First, 0usize), (0.0, MorphTiming::Second, 1)] {
+        let out = morph(&g, [&b0, &b1], [&fx.tracks[0], &fx.tracks[1]], &vec![a; FRAMES[s]], timing).unwrap();
+        let e = mean_error(&out, &fx.raw[s]);
+        assert!(e < 1e-3, "morph a = {a}: subject {s}, {e} mm");
+    }
+    // Blended rotations stay rotations.
+    let r = blend_rotation(&fx.tracks[0].rotations[5], &fx.tracks[1].rotations[9], 0.3);
+    for i in 0..3 {
+        for j in 0..3 {
+            let d: f64 = (0..3).map(|k| r[i][k] * r[j][k]).sum();
+            assert!((d - if i == j { 1.0 } else { 0.0 }).abs() < 1e-12);
+        }
+    }
 }
