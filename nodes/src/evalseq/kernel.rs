@@ -18,7 +18,7 @@
 use nalgebra::Vector3;
 
 use crate::evaldepth::kernel::{EvalError, MeshBvh};
-use crate::evaltrack::kernel::{anchor, quantile, Anchor, AnchorParams};
+use crate::evaltrack::kernel::{anchor, anchor_on, facing_triangles, quantile, Anchor, AnchorParams};
 use crate::register::kernel::rigid::{procrustes, ScaleMode, Similarity};
 
 /// How synthesised vertices correspond to the truth.
@@ -97,15 +97,6 @@ fn check_frames(what: &str, frames: &[&[[f64; 3]]]) -> Result<(), EvalError> {
     Ok(())
 }
 
-fn rigid(t: &Similarity, pts: &[[f64; 3]]) -> Vec<[f64; 3]> {
-    pts.iter()
-        .map(|p| {
-            let y = t.rotation * Vector3::new(p[0], p[1], p[2]) + t.translation;
-            [y[0], y[1], y[2]]
-        })
-        .collect()
-}
-
 fn fit(src: &[[f64; 3]], dst: &[[f64; 3]]) -> Result<Similarity, EvalError> {
     procrustes(src, dst, ScaleMode::Fixed).map_err(|e| EvalError::BadMesh(format!("alignment: {e}")))
 }
@@ -149,10 +140,12 @@ fn align_first(
     if p.correspondence == Correspondence::Vertex {
         return fit(synth, truth);
     }
+    let bvh = MeshBvh::new(truth, faces)?;
+    let facing = facing_triangles(truth, faces, anchor_params);
     let mut total = Similarity::identity();
     for _ in 0..p.align_iterations.max(1) {
-        let moved = rigid(&total, synth);
-        let anchors = anchor(&moved, truth, faces, anchor_params)?;
+        let moved = total.apply_all(synth);
+        let anchors = anchor_on(&bvh, &facing, &moved, truth, faces)?;
         let mut pairs = Vec::new();
         for (v, an) in moved.iter().zip(&anchors) {
             if an.evaluated {
@@ -215,7 +208,7 @@ pub fn evaluate(
     }
     let ap = AnchorParams { face_vertices: p.face_vertices, camera: [0.0; 3] };
     let alignment = if p.align { align_first(synth[0], truth[0], faces, p, &ap)? } else { Similarity::identity() };
-    let moved: Vec<Vec<[f64; 3]>> = synth.iter().map(|v| rigid(&alignment, v)).collect();
+    let moved: Vec<Vec<[f64; 3]>> = synth.iter().map(|v| alignment.apply_all(v)).collect();
     let anchors: Option<Vec<Anchor>> = match p.correspondence {
         Correspondence::Anchor => Some(anchor(&moved[0], truth[0], faces, &ap)?),
         Correspondence::Vertex => None,

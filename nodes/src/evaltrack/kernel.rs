@@ -83,9 +83,14 @@ pub fn anchor(
     faces: &[[u32; 3]],
     params: &AnchorParams,
 ) -> Result<Vec<Anchor>, EvalError> {
-    check_mesh("tracked mesh", tracked)?;
     let bvh = MeshBvh::new(truth, faces)?;
-    let facing: Vec<bool> = faces
+    anchor_on(&bvh, &facing_triangles(truth, faces, params), tracked, truth, faces)
+}
+
+/// Which truth triangles count for anchoring: inside the face region and facing the
+/// camera (see [`AnchorParams`]).
+pub fn facing_triangles(truth: &[[f64; 3]], faces: &[[u32; 3]], params: &AnchorParams) -> Vec<bool> {
+    faces
         .iter()
         .map(|t| {
             let [a, b, c] = t.map(|i| truth[i as usize]);
@@ -94,7 +99,19 @@ pub fn anchor(
             let in_face = t.iter().all(|&i| (i as usize) < params.face_vertices);
             in_face && dot(n, sub(params.camera, centre)) > 0.0
         })
-        .collect();
+        .collect()
+}
+
+/// [`anchor`] with the truth's search structure and [`facing_triangles`] built once by
+/// the caller (for repeated anchoring on the same truth, e.g. inside an alignment).
+pub fn anchor_on(
+    bvh: &MeshBvh,
+    facing: &[bool],
+    tracked: &[[f64; 3]],
+    truth: &[[f64; 3]],
+    faces: &[[u32; 3]],
+) -> Result<Vec<Anchor>, EvalError> {
+    check_mesh("tracked mesh", tracked)?;
     Ok(tracked
         .par_iter()
         .map(|&p| {

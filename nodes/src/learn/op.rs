@@ -11,7 +11,7 @@ use faer::{Mat, MatRef};
 use super::kernel::grbf::{fit_grbf, GrbfParams, SubjectData};
 use super::kernel::lle::{lle, EigenSolver, LleParams};
 use super::kernel::model::{choose_k_by_model, ModelParams};
-use super::kernel::normalize::{normalize, remove_rotation};
+use super::kernel::normalize::{normalize, remove_rotation, IDENTITY};
 use super::kernel::style::style_svd;
 use super::kernel::unify::{unify, Parametrisation, UnifyParams};
 use crate::io;
@@ -169,14 +169,13 @@ impl Op for Normalize {
                 return Err(OpError::new(format!("subject {s}: frame {f} has {} vertices, frame 0 has {n}", v.len())));
             }
             let mut data: Vec<f64> = frames.iter().flat_map(|(_, v)| v.iter().flatten().copied()).collect();
-            let ident = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
             if rigid {
                 let (flat, r) = remove_rotation(&data, frames.len(), 3 * n)
                     .map_err(|e| OpError::new(format!("subject {s}: {e}")))?;
                 data = flat;
                 rot.extend(r);
             } else {
-                rot.extend(std::iter::repeat_n(ident, frames.len()));
+                rot.extend(std::iter::repeat_n(IDENTITY, frames.len()));
             }
             let nz = normalize(&data, frames.len(), 3 * n).map_err(|e| OpError::new(format!("subject {s}: {e}")))?;
             for (i, (f, _)) in frames.iter().enumerate() {

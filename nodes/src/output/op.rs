@@ -8,7 +8,7 @@ use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, PathRole
 use super::kernel::export::{glb_bytes, obj_bytes, ply_bytes, GlbParams, ObjParams, PlyFormat, PlyParams};
 use super::kernel::plot::{bar_chart, plot3d, BarGroup, Plot3dParams, PlotParams, Series3d};
 use super::kernel::raster::{
-    contact_sheet, encode_png, render_tiles, sample_texture_uv, Camera, Pose, RenderParams, SheetParams,
+    contact_sheet, encode_png, render_tiles, sample_texture_uv, Camera, Pose, RenderParams, Rgb8Image, SheetParams,
 };
 use crate::io;
 
@@ -296,21 +296,26 @@ impl Op for RenderSheet {
                     )
                 })?;
                 let rig = crate::capture::op::rig_of(cap, "capture")?;
-                let tex = crate::capture::op::textures_of(tb, "textures")?;
+                // Each texture converted once, not once per tile.
+                let tex: BTreeMap<String, Vec<Rgb8Image>> = crate::capture::op::textures_of(tb, "textures")?
+                    .into_iter()
+                    .map(|(s, imgs)| {
+                        let imgs = imgs
+                            .into_iter()
+                            .map(|i| Rgb8Image { width: i.width, height: i.height, data: i.data })
+                            .collect();
+                        (s, imgs)
+                    })
+                    .collect();
                 let first = ctx.params.str("texture")? == "first";
                 let mut out = Vec::with_capacity(tiles_src.len());
                 for (pos, (name, frame, first_pos)) in tiles_src.iter().zip(&tile_of) {
                     let (pts, f) = if first { (*first_pos, 0) } else { (*pos, *frame as usize) };
                     let c = match tex.get(*name).and_then(|t| t.get(f)) {
                         Some(img) => {
-                            let img = super::kernel::raster::Rgb8Image {
-                                width: img.width,
-                                height: img.height,
-                                data: img.data.clone(),
-                            };
                             let uv: Vec<Option<[f64; 2]>> =
                                 pts.iter().map(|p| rig.camera.project(p.map(f64::from))).collect();
-                            sample_texture_uv(&img, &uv, rp.base_color)
+                            sample_texture_uv(img, &uv, rp.base_color)
                                 .map_err(|e| OpError::new(format!("input `textures`: subject {name} frame {f}: {e}")))?
                         }
                         None => vec![rp.base_color; pos.len()],

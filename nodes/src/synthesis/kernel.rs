@@ -109,10 +109,8 @@ pub struct Track {
     pub rotations: Vec<Rotation>,
 }
 
-/// A rotation matrix, row-major.
-pub type Rotation = [[f64; 3]; 3];
-
-const IDENTITY: Rotation = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+use crate::learn::kernel::normalize::{centroid, rms_size};
+pub use crate::learn::kernel::normalize::{Rotation, IDENTITY};
 
 /// The rotation nearest to a 3 x 3 matrix (polar factor, by SVD; proper).
 fn nearest_rotation(m: Rotation) -> Rotation {
@@ -320,10 +318,9 @@ pub fn face_size(base: &[[f64; 3]]) -> Result<(f64, [f64; 3])> {
     if !base.iter().all(|p| p.iter().all(|v| v.is_finite())) {
         return Err(LearnError::NonFinite { what: "base geometry".into() });
     }
-    let n = base.len() as f64;
-    let c = [0, 1, 2].map(|a| base.iter().map(|p| p[a]).sum::<f64>() / n);
-    let ss: f64 = base.iter().map(|p| (0..3).map(|a| (p[a] - c[a]).powi(2)).sum::<f64>()).sum();
-    let s = (ss / n).sqrt();
+    let flat: Vec<f64> = base.iter().flatten().copied().collect();
+    let c = centroid(&flat);
+    let s = rms_size(&flat, c);
     if !(s > 0.0) {
         return Err(input("the base geometry has zero size: all its nodes coincide"));
     }
@@ -352,9 +349,13 @@ pub struct TransferParams {
 
 /// `c + R (base - c + S u) + S m`: the displaced base, turned by the head rotation
 /// about the base's centroid `c`, moved by the head travel.
-fn place(base: &[[f64; 3]], scale: f64, disp: &[f64], motion: [f64; 3], rotation: &Rotation) -> Vec<[f64; 3]> {
-    let n = base.len() as f64;
-    let c = [0, 1, 2].map(|a| base.iter().map(|p| p[a]).sum::<f64>() / n);
+fn place(
+    base: &[[f64; 3]],
+    (scale, c): (f64, [f64; 3]),
+    disp: &[f64],
+    motion: [f64; 3],
+    rotation: &Rotation,
+) -> Vec<[f64; 3]> {
     base.iter()
         .zip(disp.chunks_exact(3))
         .map(|(p, u)| {
@@ -364,9 +365,15 @@ fn place(base: &[[f64; 3]], scale: f64, disp: &[f64], motion: [f64; 3], rotation
         .collect()
 }
 
-/// The source with the largest weight (the first of equals).
-fn heaviest<'a>(sources: &'a [Source<'a>]) -> &'a Source<'a> {
-    sources.iter().fold(&sources[0], |a, b| if b.weight.abs() > a.weight.abs() { b } else { a })
+/// Index of the largest weight by magnitude (the first of equals; 0 when empty).
+pub fn heaviest(weights: impl IntoIterator<Item = f64>) -> usize {
+    let mut best = (0, f64::NEG_INFINITY);
+    for (i, w) in weights.into_iter().enumerate() {
+        if w.abs() > best.1 {
+            best = (i, w.abs());
+        }
+    }
+    best.0
 }
 
 fn mix_motion(sources: &[Source<'_>], tt: f64) -> [f64; 3] {
@@ -425,7 +432,7 @@ pub fn transfer(
             generator.rows / 3
         )));
     }
-    let (s, _) = face_size(base)?;
+    let size = face_size(base)?;
     let t = timing.frames();
     let styles = vec![style.to_vec(); t];
     let disp = generator.synthesize(&styles, timing.coords.as_ref())?;
@@ -434,7 +441,7 @@ pub fn transfer(
         .map(|f| {
             let m = if params.translation { mix_motion(sources, tau(f, t)) } else { [0.0; 3] };
             let r = if params.translation { timing.rotation_at(tau(f, t)) } else { IDENTITY };
-            place(base, s, &disp[f * d..(f + 1) * d], m, &r)
+            place(base, size, &disp[f * d..(f + 1) * d], m, &r)
         })
         .collect())
 }
@@ -467,7 +474,7 @@ pub fn transfer_copy(
         }
         crate::learn::kernel::error::check_finite(&format!("source {k}'s displacements"), disp)?;
     }
-    let (scale, _) = face_size(base)?;
+    let size = face_size(base)?;
     Ok((0..frames)
         .map(|f| {
             let tt = tau(f, frames);
@@ -479,8 +486,12 @@ pub fn transfer_copy(
                 }
             }
             let m = if params.translation { mix_motion(sources, tt) } else { [0.0; 3] };
-            let r = if params.translation { heaviest(sources).track.rotation_at(tt) } else { IDENTITY };
-            place(base, scale, &u, m, &r)
+            let r = if params.translation {
+                sources[heaviest(sources.iter().map(|s| s.weight))].track.rotation_at(tt)
+            } else {
+                IDENTITY
+            };
+            place(base, size, &u, m, &r)
         })
         .collect())
 }

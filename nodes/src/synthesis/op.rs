@@ -7,7 +7,8 @@ use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Params, 
 use faer::Mat;
 
 use super::kernel::{
-    morph, tau, transfer, transfer_copy, Generator, MorphTiming, Rotation, Source, Track, TransferParams,
+    heaviest, morph, tau, transfer, transfer_copy, Generator, MorphTiming, Rotation, Source, Track, TransferParams,
+    IDENTITY,
 };
 use crate::io::{self, MeshFrame};
 use crate::learn::op::{by_subject, read_embedding};
@@ -115,7 +116,7 @@ fn read_scale(batch: &RecordBatch, port: &str) -> Result<BTreeMap<String, Scale>
         let e = out.entry(s[i].clone()).or_insert((sc[i], Vec::new()));
         let r = match &rot {
             Some(r) => [[r[0][i], r[1][i], r[2][i]], [r[3][i], r[4][i], r[5][i]], [r[6][i], r[7][i], r[8][i]]],
-            None => [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            None => IDENTITY,
         };
         e.1.push((f[i], [c[0][i], c[1][i], c[2][i]], r));
     }
@@ -453,7 +454,7 @@ impl Op for SynthTransfer {
         let copy = p.str("method")? == "copy";
         let tracks = read_tracks(if copy { None } else { Some(inputs.get("unified")?) }, inputs.get("scale")?)?;
         let timing = match p.str("timing")? {
-            "" => weights.iter().fold(&weights[0], |a, b| if b.1.abs() > a.1.abs() { b } else { a }).0.clone(),
+            "" => weights[heaviest(weights.iter().map(|w| w.1))].0.clone(),
             t => t.to_string(),
         };
         let timing_track = lookup(&tracks, &timing, if copy { "scale" } else { "unified" })?;

@@ -32,6 +32,31 @@ pub struct Normalized {
     pub centroids: Vec<f64>,
 }
 
+/// Mean of the nodes of one frame (`x0 y0 z0 x1 ...`).
+pub fn centroid(row: &[f64]) -> [f64; 3] {
+    let n = (row.len() / 3).max(1) as f64;
+    let mut c = [0.0f64; 3];
+    for p in row.chunks_exact(3) {
+        for a in 0..3 {
+            c[a] += p[a];
+        }
+    }
+    c.map(|x| x / n)
+}
+
+/// The face size of one frame: RMS distance of its nodes from `centroid`.
+pub fn rms_size(row: &[f64], centroid: [f64; 3]) -> f64 {
+    let n = (row.len() / 3).max(1) as f64;
+    let mut ss = 0.0;
+    for p in row.chunks_exact(3) {
+        for a in 0..3 {
+            let d = p[a] - centroid[a];
+            ss += d * d;
+        }
+    }
+    (ss / n).sqrt()
+}
+
 /// Normalises a sequence (see the module documentation for the definitions).
 ///
 /// Errors: wrong buffer length, `dims` not a positive multiple of 3, no frames,
@@ -54,26 +79,9 @@ pub fn normalize(data: &[f64], frames: usize, dims: usize) -> Result<Normalized>
     let nodes = dims / 3;
     let mut centroids = vec![0.0; frames * 3];
     for t in 0..frames {
-        let row = &data[t * dims..(t + 1) * dims];
-        let mut c = [0.0f64; 3];
-        for v in 0..nodes {
-            for a in 0..3 {
-                c[a] += row[3 * v + a];
-            }
-        }
-        for a in 0..3 {
-            centroids[3 * t + a] = c[a] / nodes as f64;
-        }
+        centroids[3 * t..3 * t + 3].copy_from_slice(&centroid(&data[t * dims..(t + 1) * dims]));
     }
-    let base = &data[0..dims];
-    let mut ss = 0.0;
-    for v in 0..nodes {
-        for a in 0..3 {
-            let d = base[3 * v + a] - centroids[a];
-            ss += d * d;
-        }
-    }
-    let scale = (ss / nodes as f64).sqrt();
+    let scale = rms_size(&data[0..dims], [centroids[0], centroids[1], centroids[2]]);
     if !(scale > 0.0) || !scale.is_finite() {
         return Err(degenerate("the base frame (frame 0) has zero size: all its nodes coincide"));
     }
@@ -137,6 +145,9 @@ pub fn denormalize(positions: &[f64], frames: usize, dims: usize, scale: f64, ce
 /// A rotation matrix, row-major.
 pub type Rotation = [[f64; 3]; 3];
 
+/// The identity rotation.
+pub const IDENTITY: Rotation = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+
 /// Removes each frame's rigid head rotation before [`normalize`]: frame `t`'s rotation
 /// `R_t` is the least-squares one (Kabsch) carrying the base frame's nodes, about their
 /// centroid, onto frame `t`'s, about its own; the frame is replaced by
@@ -158,15 +169,14 @@ pub fn remove_rotation(data: &[f64], frames: usize, dims: usize) -> Result<(Vec<
     for t in 0..frames {
         let cur = pts(t);
         let r = if t == 0 {
-            [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+            IDENTITY
         } else {
             let sim = procrustes(&base, &cur, ScaleMode::Fixed)
                 .map_err(|e| degenerate(format!("frame {t}: the rigid rotation cannot be estimated: {e}")))?;
             let m = sim.rotation;
             [[m[(0, 0)], m[(0, 1)], m[(0, 2)]], [m[(1, 0)], m[(1, 1)], m[(1, 2)]], [m[(2, 0)], m[(2, 1)], m[(2, 2)]]]
         };
-        let n = cur.len() as f64;
-        let c = [0, 1, 2].map(|a| cur.iter().map(|p| p[a]).sum::<f64>() / n);
+        let c = centroid(&data[t * dims..(t + 1) * dims]);
         for p in &cur {
             let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
             for a in 0..3 {
