@@ -248,7 +248,7 @@ impl Op for EmbedLle {
          `k_range`, the k whose fitted generative model (unify, GRBF) reconstructs the sequence best (paper §4.1)."
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn params(&self) -> Vec<ParamDecl> {
         vec![
@@ -467,7 +467,7 @@ impl Op for FitGrbf {
          linear terms)."
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn params(&self) -> Vec<ParamDecl> {
         vec![

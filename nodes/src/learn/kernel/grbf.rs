@@ -40,8 +40,10 @@ pub struct SubjectData<'a> {
 }
 
 /// Fits `B^s` (`d x (N + e + 1)`) for every subject, with centres (row-major `N x e`)
-/// shared by all subjects. Runs the large products on the caller's rayon pool
-/// ([`super::linalg::par_matmul`]).
+/// shared by all subjects. The subjects' solve operators are computed in parallel and
+/// each `B^s = Y^T S^T` is one product split over fixed row blocks of the output, all
+/// on the caller's rayon pool; every output entry comes from one sequential product, so
+/// the result does not depend on the number of threads.
 pub fn fit_grbf(
     centres: &[f64],
     dim: usize,
@@ -49,11 +51,11 @@ pub fn fit_grbf(
     dims: usize,
     p: &GrbfParams,
 ) -> Result<Vec<Mat<f64>>> {
+    use rayon::prelude::*;
     if dims == 0 {
         return Err(param("the motion has zero dimensions"));
     }
     let tp = TpsParams { lambda: p.lambda, rcond: p.rcond };
-    let mut out = Vec::with_capacity(subjects.len());
     for (s, sub) in subjects.iter().enumerate() {
         let t = sub.coords.nrows();
         if sub.coords.ncols() != dim {
@@ -70,15 +72,47 @@ pub fn fit_grbf(
                 got: sub.motion.len(),
             });
         }
-        super::error::check_finite(&format!("subject {s}'s motion"), sub.motion)?;
-        let pts = super::linalg::to_row_major(sub.coords);
-        let op = solve_operator(centres, &pts, dim, &tp)?;
-        let y = MatRef::from_row_major_slice(sub.motion, t, dims);
-        // B^s = (op y)^T, d x (N + e + 1).
-        let b = par_matmul(op.as_ref(), y).transpose().to_owned();
+    }
+    let ops: Vec<Mat<f64>> = subjects
+        .par_iter()
+        .map(|sub| solve_operator(centres, &super::linalg::to_row_major(sub.coords), dim, &tp))
+        .collect::<Result<_>>()?;
+    let mut out = Vec::with_capacity(subjects.len());
+    for (s, (sub, op)) in subjects.iter().zip(&ops).enumerate() {
+        let t = sub.coords.nrows();
+        // The motion is row-major T x d, so its transpose is a column-major d x T view.
+        let yt = MatRef::from_row_major_slice(sub.motion, t, dims).transpose();
+        let b = par_matmul_rows(yt, op.transpose());
+        // A non-finite motion value makes its whole output row non-finite (0 * inf and
+        // 0 * NaN are NaN), so checking B (N + e + 1 values per dimension instead of T)
+        // finds every bad input; the input is then scanned only to name the problem.
+        if !b.col_iter().all(|c| c.iter().all(|v| v.is_finite())) {
+            super::error::check_finite(&format!("subject {s}'s motion"), sub.motion)?;
+            return Err(super::error::numerical(format!("subject {s}'s GRBF coefficients overflowed")));
+        }
         out.push(b);
     }
     Ok(out)
+}
+
+/// `lhs * rhs` for a tall `lhs`, with the rows of the output split into fixed blocks of
+/// `ROWS`, each block one sequential faer product on the caller's rayon pool.
+fn par_matmul_rows(lhs: MatRef<'_, f64>, rhs: MatRef<'_, f64>) -> Mat<f64> {
+    use rayon::prelude::*;
+    const ROWS: usize = 2048;
+    let (m, n) = (lhs.nrows(), rhs.ncols());
+    let pieces: Vec<Mat<f64>> = (0..m.div_ceil(ROWS))
+        .into_par_iter()
+        .map(|c| {
+            let r0 = c * ROWS;
+            super::linalg::matmul(lhs.subrows(r0, ROWS.min(m - r0)), rhs, faer::Par::Seq)
+        })
+        .collect();
+    let mut out = Mat::<f64>::zeros(m, n);
+    for (c, piece) in pieces.iter().enumerate() {
+        out.as_mut().subrows_mut(c * ROWS, piece.nrows()).copy_from(piece.as_ref());
+    }
+    out
 }
 
 /// Evaluates `y_t = B psi(x_t)` for `B` (`d x (N + e + 1)`) at `points` (`T x e`);
@@ -206,6 +240,28 @@ mod tests {
             for i in 0..dims {
                 assert_eq!(a[0][(i, j)].to_bits(), b[0][(i, j)].to_bits());
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod bad_input_tests {
+    use super::*;
+
+    #[test]
+    fn non_finite_motion_is_reported_for_its_subject() {
+        let t = 20;
+        let x = Mat::<f64>::from_fn(t, 2, |i, a| if a == 0 { i as f64 / (t - 1) as f64 } else { 0.0 });
+        let centres = super::super::linalg::to_row_major(x.subrows(0, 5).as_ref());
+        let dims = 3000;
+        let good: Vec<f64> = (0..t * dims).map(|k| (k as f64 * 0.01).sin()).collect();
+        for bad_value in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            let mut bad = good.clone();
+            bad[7 * dims + 2500] = bad_value;
+            let subs =
+                [SubjectData { coords: x.as_ref(), motion: &good }, SubjectData { coords: x.as_ref(), motion: &bad }];
+            let err = fit_grbf(&centres, 2, &subs, dims, &GrbfParams::default()).unwrap_err();
+            assert!(matches!(&err, LearnError::NonFinite { what } if what.contains("subject 1")), "{err}");
         }
     }
 }

@@ -77,32 +77,25 @@ fn centred(data: &[f64], frames: usize, dims: usize) -> Vec<f64> {
     xc
 }
 
-/// Full Gram matrix of mean-centred data: the columns are split into a fixed number of
-/// chunks whose lower-triangular partial Gram matrices are computed in parallel (each by
-/// a sequential faer product) and summed in chunk order.
+/// Full Gram matrix of mean-centred data: the data are centred once (a row-major copy),
+/// then the columns are split into a fixed number of chunks whose lower-triangular
+/// partial Gram matrices are computed in parallel (each by a sequential faer product on
+/// a strided view of the copy) and summed in chunk order.
 pub fn gram(data: &[f64], frames: usize, dims: usize) -> Gram {
+    let xc = centred(data, frames, dims);
+    let all = MatRef::from_row_major_slice(&xc, frames, dims);
     let chunk = dims.div_ceil(GRAM_CHUNKS).max(1);
     let parts: Vec<Mat<f64>> = (0..dims.div_ceil(chunk))
         .into_par_iter()
         .map(|c| {
-            // Each task centres its own columns (column-major copy), so the copy is
-            // parallel too and the product reads contiguous columns.
             let c0 = c * chunk;
-            let w = chunk.min(dims - c0);
-            let mut mean = vec![0.0; w];
-            for t in 0..frames {
-                for (m, v) in mean.iter_mut().zip(&data[t * dims + c0..t * dims + c0 + w]) {
-                    *m += v;
-                }
-            }
-            mean.iter_mut().for_each(|m| *m /= frames as f64);
-            let x = Mat::<f64>::from_fn(frames, w, |t, a| data[t * dims + c0 + a] - mean[a]);
+            let x = all.subcols(c0, chunk.min(dims - c0));
             let mut g = Mat::<f64>::zeros(frames, frames);
             triangular::matmul(
                 g.as_mut(),
                 BlockStructure::TriangularLower,
                 Accum::Replace,
-                x.as_ref(),
+                x,
                 BlockStructure::Rectangular,
                 x.transpose(),
                 BlockStructure::Rectangular,
@@ -207,11 +200,17 @@ pub fn knn_with_gram(data: &[f64], frames: usize, dims: usize, k: usize) -> Resu
 }
 
 /// Exact kNN for many frames in high dimension. With `y_i` the coordinates of the
-/// centred frame in the top principal directions and `r_i` the squared norm of the
-/// remainder, `|x_i - x_j|^2 = |y_i - y_j|^2 + |q_i - q_j|^2 >= |y_i - y_j|^2 +
-/// (sqrt r_i - sqrt r_j)^2`. Candidates are visited in increasing order of this lower
-/// bound and their exact distances computed, until the bound exceeds the current k-th
-/// exact distance; the result is exact (the bound is loosened by a rounding margin).
+/// centred frame in the top principal directions and `r_i` the norm of the remainder,
+/// `|x_i - x_j|^2 = |y_i - y_j|^2 + |q_i - q_j|^2 >= |y_i - y_j|^2 + (r_i - r_j)^2`:
+/// the squared distance between the `(p + 1)`-vectors `z = (y, r)` is a lower bound of
+/// the true one, and so is the squared difference of the first principal coordinate
+/// alone. The frames are sorted by that coordinate; each query sweeps outwards from its
+/// own position (nearest first coordinate first), computes the `z` bound of every frame
+/// it passes and the exact distance only where the bound does not already exceed the
+/// current k-th exact distance, and stops on each side once the first-coordinate gap
+/// alone exceeds it. The result is exact (every bound is loosened by a rounding
+/// margin); how much of the sequence a query visits depends on how well the leading
+/// component spreads the data, which for an expression sequence (a curve) is well.
 fn knn_projected(data: &[f64], frames: usize, dims: usize, k: usize, out: &mut [usize]) -> Result<()> {
     let xc = centred(data, frames, dims);
     let all = MatRef::from_row_major_slice(&xc, frames, dims);
@@ -237,62 +236,86 @@ fn knn_projected(data: &[f64], frames: usize, dims: usize, k: usize, out: &mut [
     }
     let (_, vecs) = super::linalg::sym_eig(cov.as_ref(), Par::Seq)?;
     let p = PROJ_DIMS.min(dims);
-    let basis = vecs.subcols(dims - p, p).to_owned();
-    let mut y = vec![0.0; frames * p];
-    let mut rem = vec![0.0; frames];
-    y.par_chunks_mut(p).zip(rem.par_iter_mut()).enumerate().for_each(|(i, (yi, ri))| {
+    // Row-major dims x p basis, the leading direction first.
+    let basis: Vec<f64> =
+        (0..dims).flat_map(|a| (0..p).map(move |c| (a, c))).map(|(a, c)| vecs[(a, dims - 1 - c)]).collect();
+    let zd = p + 1;
+    let mut z = vec![0.0; frames * zd];
+    z.par_chunks_mut(zd).enumerate().for_each(|(i, zi)| {
         let xi = &xc[i * dims..(i + 1) * dims];
-        for (c, v) in yi.iter_mut().enumerate() {
-            *v = (0..dims).map(|a| xi[a] * basis[(a, c)]).sum();
+        let (yi, ri) = zi.split_at_mut(p);
+        for (a, &x) in xi.iter().enumerate() {
+            for (v, b) in yi.iter_mut().zip(&basis[a * p..(a + 1) * p]) {
+                *v += x * b;
+            }
         }
         let n: f64 = super::linalg::dot(xi, xi);
         let py: f64 = yi.iter().map(|v| v * v).sum();
-        *ri = (n - py).max(0.0).sqrt();
+        ri[0] = (n - py).max(0.0).sqrt();
     });
     let norms: Vec<f64> = xc.par_chunks(dims).map(|r| super::linalg::dot(r, r)).collect();
     let max_norm = norms.iter().cloned().fold(0.0f64, f64::max);
-    out.par_chunks_mut(k).enumerate().for_each_init(
-        || (Vec::new(), Vec::new()),
-        |(lb, best): &mut (Candidates, Candidates), (i, o)| {
-            let yi = &y[i * p..(i + 1) * p];
-            lb.clear();
-            lb.extend((0..frames).filter(|&j| j != i).map(|j| {
-                let dr = rem[i] - rem[j];
-                (sq_dist(yi, &y[j * p..(j + 1) * p]) + dr * dr, j)
-            }));
-            let margin = 1e-10 * (norms[i] + max_norm);
-            let xi = &data[i * dims..(i + 1) * dims];
-            best.clear();
-            // Visit candidates in lower-bound order, a growing prefix at a time.
-            let mut done = 0;
-            let mut want = (4 * k).min(lb.len());
-            loop {
-                if want < lb.len() {
-                    lb[done..].select_nth_unstable_by(want - done - 1, ordered);
+    // Sort by the leading coordinate (ties by index); keep the bound vectors in that order.
+    let mut order: Vec<usize> = (0..frames).collect();
+    order.sort_by(|&a, &b| z[a * zd].total_cmp(&z[b * zd]).then(a.cmp(&b)));
+    let mut pos = vec![0usize; frames];
+    for (q, &i) in order.iter().enumerate() {
+        pos[i] = q;
+    }
+    let zs: Vec<f64> = order.iter().flat_map(|&i| z[i * zd..(i + 1) * zd].iter().copied()).collect();
+    out.par_chunks_mut(k).enumerate().for_each_init(Vec::new, |best: &mut Candidates, (i, o)| {
+        let q = pos[i];
+        let zi = &zs[q * zd..(q + 1) * zd];
+        let margin = 1e-10 * (norms[i] + max_norm);
+        let xi = &data[i * dims..(i + 1) * dims];
+        best.clear();
+        let kth = |best: &Candidates| if best.len() >= k { best[k - 1].0 } else { f64::INFINITY };
+        // Next unvisited positions below and above the query.
+        let (mut lo, mut hi) = (q, q + 1);
+        let (mut lo_open, mut hi_open) = (q > 0, q + 1 < frames);
+        while lo_open || hi_open {
+            let gap = |c: usize| {
+                let d = zs[c * zd] - zi[0];
+                d * d
+            };
+            // Take the side whose next frame is nearer in the leading coordinate.
+            let take_lo = match (lo_open, hi_open) {
+                (true, true) => gap(lo - 1) <= gap(hi),
+                (l, _) => l,
+            };
+            let c = if take_lo { lo - 1 } else { hi };
+            let limit = kth(best);
+            if gap(c) - margin > limit {
+                // Every further frame on this side is farther in that coordinate alone.
+                if take_lo {
+                    lo_open = false;
+                } else {
+                    hi_open = false;
                 }
-                lb[done..want].sort_by(ordered);
-                let mut stop = false;
-                for e in &lb[done..want] {
-                    if best.len() >= k && e.0 - margin > best[k - 1].0 {
-                        stop = true;
-                        break;
-                    }
-                    let d = sq_dist(xi, &data[e.1 * dims..(e.1 + 1) * dims]);
-                    let pos = best.partition_point(|b| ordered(b, &(d, e.1)) == std::cmp::Ordering::Less);
-                    best.insert(pos, (d, e.1));
-                    best.truncate(k);
-                }
-                done = want;
-                if stop || done >= lb.len() {
-                    break;
-                }
-                want = (2 * want).min(lb.len());
+                continue;
             }
-            for (slot, e) in o.iter_mut().zip(best.iter()) {
-                *slot = e.1;
+            if take_lo {
+                lo -= 1;
+                lo_open = lo > 0;
+            } else {
+                hi += 1;
+                hi_open = hi < frames;
             }
-        },
-    );
+            if sq_dist(zi, &zs[c * zd..(c + 1) * zd]) - margin > limit {
+                continue;
+            }
+            let j = order[c];
+            let d = sq_dist(xi, &data[j * dims..(j + 1) * dims]);
+            let at = best.partition_point(|b| ordered(b, &(d, j)) == std::cmp::Ordering::Less);
+            if at < k {
+                best.insert(at, (d, j));
+                best.truncate(k);
+            }
+        }
+        for (slot, e) in o.iter_mut().zip(best.iter()) {
+            *slot = e.1;
+        }
+    });
     Ok(())
 }
 
@@ -330,6 +353,28 @@ mod tests {
         for &(frames, dims) in &[(60, 3), (70, 40), (50, 600), (2100, 20), (2100, 45)] {
             let d = data(frames, dims);
             assert_eq!(knn(&d, frames, dims, 7).unwrap(), reference(&d, frames, dims, 7));
+        }
+    }
+
+    #[test]
+    fn projected_search_is_exact_on_unstructured_and_duplicated_data() {
+        // Pseudo-random points (no low-dimensional structure, so the sweep visits much
+        // of the sequence), with every 50th frame duplicated to exercise exact ties.
+        let (frames, dims) = (2200, 24);
+        let mut x = Lcg(7);
+        let mut d: Vec<f64> = (0..frames * dims).map(|_| x.next()).collect();
+        for t in (50..frames).step_by(50) {
+            let (a, b) = d.split_at_mut(t * dims);
+            b[..dims].copy_from_slice(&a[(t - 50) * dims..(t - 49) * dims]);
+        }
+        assert_eq!(knn(&d, frames, dims, 9).unwrap(), reference(&d, frames, dims, 9));
+    }
+
+    struct Lcg(u64);
+    impl Lcg {
+        fn next(&mut self) -> f64 {
+            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (self.0 >> 11) as f64 / (1u64 << 53) as f64
         }
     }
 

@@ -272,8 +272,8 @@ mod tests {
             want.push(r);
             for v in 0..nodes {
                 let p = [base[3 * v], base[3 * v + 1], base[3 * v + 2]];
-                for a in 0..3 {
-                    d.push(r[a][0] * p[0] + r[a][1] * p[1] + r[a][2] * p[2] + 3.0 * t as f64);
+                for row in &r {
+                    d.push(row[0] * p[0] + row[1] * p[1] + row[2] * p[2] + 3.0 * t as f64);
                 }
             }
         }

@@ -154,7 +154,7 @@ fn a_morph_in_between_lies_between_and_a_ramp_ends_at_both_subjects() {
 fn transfer_onto_the_source_itself_reproduces_it() {
     let fx = fixture(false);
     let g = generator(&fx.model);
-    for s in 0..3 {
+    for (s, &frames) in FRAMES.iter().enumerate() {
         let b = fx.model.style.style(s);
         let base = frame(&fx.raw[s], 0);
         let src = [Source { weight: 1.0, track: &fx.tracks[s] }];
@@ -163,7 +163,7 @@ fn transfer_onto_the_source_itself_reproduces_it() {
         let e = mean_error(&out, &fx.raw[s]);
         assert!(e < 1e-3, "subject {s}: {e} mm");
         // The naive copy is exact by construction.
-        let copy = transfer_copy(&[&fx.norm[s].displacements], &src, &base, FRAMES[s], &p).unwrap();
+        let copy = transfer_copy(&[&fx.norm[s].displacements], &src, &base, frames, &p).unwrap();
         assert!(mean_error(&copy, &fx.raw[s]) < 1e-9);
     }
 }
@@ -310,13 +310,13 @@ fn with_the_head_rotation_taken_out_and_put_back_subjects_are_reproduced() {
     let fx = rotating_fixture(false);
     let g = generator(&fx.model);
     let p = TransferParams { translation: true };
-    for s in 0..3 {
+    for (s, &frames) in FRAMES.iter().enumerate() {
         let base = frame(&fx.raw[s], 0);
         let src = [Source { weight: 1.0, track: &fx.tracks[s] }];
         let out = transfer(&g, &fx.model.style.style(s), &fx.tracks[s], &src, &base, &p).unwrap();
         let e = mean_error(&out, &fx.raw[s]);
         assert!(e < 1e-3, "transfer onto itself, subject {s}: {e} mm");
-        let copy = transfer_copy(&[&fx.norm[s].displacements], &src, &base, FRAMES[s], &p).unwrap();
+        let copy = transfer_copy(&[&fx.norm[s].displacements], &src, &base, frames, &p).unwrap();
         assert!(mean_error(&copy, &fx.raw[s]) < 1e-9, "copy onto itself, subject {s}");
     }
     let fx = rotating_fixture(true);
