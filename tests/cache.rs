@@ -253,6 +253,28 @@ fn parquet_exports_read_back_as_plain_columns() {
     assert_eq!(&back, table.as_ref());
 }
 
+#[test]
+fn an_including_file_redirects_an_included_export_of_the_same_port() {
+    // DIAMOND exports both.table twice (one file may export a port to several formats);
+    // a variant that includes it and exports both.table itself replaces both, and keeps
+    // the included files' other exports.
+    let dir = tempfile::tempdir().unwrap();
+    let base = DIAMOND.to_string() + "\n[[export]]\nfrom = \"c.features\"\npath = \"out/c.arrow\"\n";
+    write(&dir.path().join("base.toml"), &base);
+    std::fs::create_dir_all(dir.path().join("small")).unwrap();
+    let v = write(
+        &dir.path().join("small/variant.toml"),
+        "[graph]\nname = \"variant\"\ninclude = [\"../base.toml\"]\n\n[[export]]\nfrom = \"both.table\"\npath = \"../out/both-small.arrow\"\n",
+    );
+    let r = run(&v, &[], 2);
+    assert!(r.ok(), "{:?}", r.failures);
+    let out = dir.path().join("out");
+    let mut files: Vec<String> =
+        std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    files.sort();
+    assert_eq!(files, ["both-small.arrow", "c.arrow"]);
+}
+
 fn arrow_select_concat(b: &[arrow_array::RecordBatch]) -> arrow_array::RecordBatch {
     faceflow_engine::table::concat(&b[0].schema(), b).unwrap()
 }

@@ -40,6 +40,28 @@ fn every_pipeline_graph_meets_its_expectations() {
 }
 
 #[test]
+fn every_shipped_graph_is_valid() {
+    // The full-size graphs are too slow for the test suite; their small variants run
+    // above (tests/graphs/ includes them). Every shipped graph must at least validate.
+    let mut shipped: Vec<PathBuf> = ["graphs", "graphs/examples"]
+        .iter()
+        .flat_map(|d| std::fs::read_dir(d).unwrap().flatten().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    shipped.sort();
+    assert!(shipped.len() >= 12, "{shipped:?}");
+    for name in ["acquire", "track", "learn", "morph", "transfer", "paper"] {
+        for variant in [format!("graphs/{name}.toml"), format!("graphs/{name}-small.toml")] {
+            assert!(shipped.contains(&PathBuf::from(&variant)), "{variant} is shipped");
+        }
+    }
+    for g in &shipped {
+        let out = Command::new(env!("CARGO_BIN_EXE_faceflow")).arg("check").arg(g).output().unwrap();
+        assert!(out.status.success(), "{}: {}", g.display(), String::from_utf8_lossy(&out.stderr));
+    }
+}
+
+#[test]
 fn expectations_that_do_not_hold_fail_with_exit_one_and_say_why() {
     let dir = tempfile::tempdir().unwrap();
     let g = common::write(

@@ -107,6 +107,11 @@ pub fn load(path: &Path, registry: &Registry, opts: &LoadOptions) -> Result<Grap
     }
 }
 
+/// The `from` of an `[[export]]` table, when it is a string.
+fn export_from(t: &RawTable) -> Option<&str> {
+    t.entries.iter().find(|e| e.0 == "from").and_then(|e| e.1.as_str())
+}
+
 /// A node after its op, parameters and ports checked out.
 type Resolved = (Arc<dyn Op>, Params, Vec<PortDecl>, Vec<PortDecl>, Vec<PathBuf>);
 
@@ -322,6 +327,10 @@ impl Loader {
                 merged.nodes.push(n);
             }
         }
+        // An export of this file replaces the included files' exports of the same port
+        // (so a variant can send an included graph's tables elsewhere).
+        let own_from: Vec<&str> = own.exports.iter().filter_map(export_from).collect();
+        merged.exports.retain(|t| export_from(t).is_none_or(|f| !own_from.contains(&f)));
         merged.exports.extend(own.exports);
         merged.expects.extend(own.expects);
         if own.name.is_some() {
