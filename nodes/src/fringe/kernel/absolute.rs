@@ -9,8 +9,13 @@
 //! pixel), the cross is laid on the surface patch at that distance, assumed
 //! perpendicular to the projector axis, and projected into the camera: 20 samples on
 //! the arms and 8 in the quadrants between them. The score is
-//! `1 - mean(arm gamma) / mean(quadrant gamma)`, where an arm sample takes the lowest
-//! gamma of the four pixels around it (the arms are only ~2 camera pixels wide); the
+//! `1 - max over the four arms of mean(arm gamma) / mean(quadrant gamma)`: all four
+//! arms must be dark, where a dark line or edge darkens at most two. An arm sample takes
+//! the lowest gamma of the four pixels around it (the arms are only ~2 camera pixels
+//! wide) and counts only where the pixel is lit (offset above the mask's threshold):
+//! shadow and background carry no fringe either and must not pass for an arm (before
+//! this rule the search locked onto the background at the image edge on every synthetic
+//! face). Quadrant samples count only on the phase mask's valid pixels. The
 //! best-scoring candidate is the marker if its score reaches `min_contrast` and its
 //! quadrants carry fringe. Its absolute phase is `2 pi mu / period`. The unwrapped
 //! relative phase of the group that surrounds the centre is fitted by a plane
@@ -192,13 +197,17 @@ impl MarkerSearch {
         TAU * self.marker.center[0] / self.period
     }
 
-    /// Finds the cross in a data-modulation map (`gamma`, row-major; 0 on background).
-    pub fn find(&self, gamma: &[f32], params: &MarkerParams) -> Option<MarkerHit> {
+    /// Finds the cross in two data-modulation maps (row-major): `arm_gamma` is B / A
+    /// where the pixel is lit (offset A above the mask's threshold) and large where it
+    /// is not, so shadow and background, which carry no fringe either, can never look
+    /// like an arm; `quad_gamma` is B / A on the phase mask's valid pixels and 0
+    /// elsewhere, so the quadrants must carry real fringe.
+    pub fn find(&self, arm_gamma: &[f32], quad_gamma: &[f32], params: &MarkerParams) -> Option<MarkerHit> {
         let w = self.width;
-        if gamma.len() != w * self.height {
+        if arm_gamma.len() != w * self.height || quad_gamma.len() != arm_gamma.len() {
             return None;
         }
-        let at = |x: f32, y: f32| -> (f32, f32) {
+        let at = |gamma: &[f32], x: f32, y: f32| -> (f32, f32) {
             // Bilinear value and the minimum of the four pixels.
             let (i, j) = (x.floor() as usize, y.floor() as usize);
             let (fx, fy) = (x - i as f32, y - j as f32);
@@ -211,13 +220,16 @@ impl MarkerSearch {
             .candidates
             .iter()
             .map(|c| {
-                let mut arm = 0f32;
-                for s in &c.samples[..ARM_SAMPLES] {
-                    arm += at(s[0], s[1]).1;
+                // Per arm (samples alternate: left, down, right, up, ...): the cross
+                // needs all four arms dark, a dark line or edge darkens at most two.
+                let mut arms = [0f32; 4];
+                for (k, s) in c.samples[..ARM_SAMPLES].iter().enumerate() {
+                    arms[k % 4] += at(arm_gamma, s[0], s[1]).1;
                 }
+                let arm = arms.iter().cloned().fold(0f32, f32::max) * 4.0;
                 let mut quad = 0f32;
                 for s in &c.samples[ARM_SAMPLES..] {
-                    quad += at(s[0], s[1]).0;
+                    quad += at(quad_gamma, s[0], s[1]).0;
                 }
                 let arm = arm / ARM_SAMPLES as f32;
                 let quad = quad / (c.samples.len() - ARM_SAMPLES) as f32;

@@ -425,19 +425,22 @@ impl Decoder {
         let mut offset: Vec<Option<i32>> = vec![None; g.sizes.len()];
         let set = &self.rig.fringes[s];
         if let Some(search) = &self.search[s] {
-            let gamma: Vec<f32> = (0..w * h)
+            // Arms: lit pixels without fringe (unlit ones get a large value, they are
+            // shadow or background). Quadrants: valid fringe pixels only.
+            let (arm_gamma, quad_gamma): (Vec<f32>, Vec<f32>) = (0..w * h)
                 .into_par_iter()
                 .with_min_len(4096)
                 .map(|i| {
                     let a = m.offset[i];
                     if a >= self.cfg.mask.min_offset && a > 0.0 {
-                        (m.modulation[i] / a).min(4.0)
+                        let g = (m.modulation[i] / a).min(4.0);
+                        (g, if m.mask[i] { g } else { 0.0 })
                     } else {
-                        0.0
+                        (4.0, 0.0)
                     }
                 })
-                .collect();
-            if let Some(hit) = search.find(&gamma, &self.cfg.marker) {
+                .unzip();
+            if let Some(hit) = search.find(&arm_gamma, &quad_gamma, &self.cfg.marker) {
                 if let Some((label, k)) = search.group_order(&hit, &m.phase, &g, &self.cfg.marker) {
                     offset[label as usize] = Some(k);
                     stats.groups_marker = 1;
