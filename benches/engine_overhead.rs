@@ -31,6 +31,7 @@ fn run(dir: &Path, reg: &faceflow_engine::Registry) {
         previous: None,
         progress: &Quiet,
         exports: false,
+        executor: Default::default(),
     };
     let r = faceflow_engine::run(&g, reg, &opts);
     assert!(r.ok());

@@ -1,4 +1,5 @@
-//! The `faceflow` command line: run, check, watch, ops, graph, show, cache.
+//! The `faceflow` command line: run, check, watch, test, ops, graph, show, cache, and
+//! the hidden `task` that a Slurm array task runs.
 //!
 //! Exit codes: 0 success, 1 a run failed, 2 invalid graph or usage.
 
@@ -10,8 +11,13 @@ use anyhow::{anyhow, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use faceflow_engine::cache::Lookup;
 use faceflow_engine::record::RunRecord;
-use faceflow_engine::{catalogue, dot, Cache, Graph, LoadOptions, Outcome, Progress, Registry, RunOptions};
+use faceflow_engine::slurm::{SlurmConfig, TaskStatus};
+use faceflow_engine::{
+    catalogue, dot, Cache, Executor, ExecutorKind, Graph, LoadOptions, Outcome, Progress, Registry, RunOptions,
+    TaskSpec,
+};
 
+mod interrupt;
 mod progress;
 mod watch;
 
@@ -45,6 +51,25 @@ struct ExecArgs {
     /// Do not write the graph's [[export]] files.
     #[arg(long)]
     no_export: bool,
+    /// Where nodes compute: `local` (this process) or `slurm` (job arrays on a shared
+    /// cache; docs/cluster.md). Default: the graph's `[graph] executor`, else local.
+    #[arg(long, value_enum)]
+    executor: Option<ExecutorArg>,
+    /// Slurm partition for the arrays (default: sbatch's own, e.g. SBATCH_PARTITION).
+    #[arg(long, value_name = "NAME")]
+    slurm_partition: Option<String>,
+    /// Slurm account for the arrays (default: sbatch's own, e.g. SBATCH_ACCOUNT).
+    #[arg(long, value_name = "NAME")]
+    slurm_account: Option<String>,
+    /// A further sbatch option for every array, e.g. --slurm-arg=--qos=short.
+    #[arg(long, value_name = "OPTION", allow_hyphen_values = true)]
+    slurm_arg: Vec<String>,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ExecutorArg {
+    Local,
+    Slurm,
 }
 
 #[derive(Subcommand)]
@@ -116,6 +141,37 @@ enum Cmd {
         #[command(subcommand)]
         cmd: CacheCmd,
     },
+    /// Compute one unit (a node, or one subject of it) into the cache, as a Slurm
+    /// array task does; the coordinator writes the arguments into its batch script.
+    #[command(hide = true)]
+    Task(TaskArgs),
+}
+
+#[derive(clap::Args)]
+struct TaskArgs {
+    #[command(flatten)]
+    g: GraphArgs,
+    /// Cache folder (default: .faceflow/cache next to the graph file).
+    #[arg(long)]
+    cache: Option<PathBuf>,
+    /// Node id.
+    #[arg(long)]
+    node: String,
+    /// Subject, for a per-subject node.
+    #[arg(long)]
+    partition: Option<String>,
+    /// The key the coordinator computed; the task refuses to compute under another.
+    #[arg(long)]
+    key: String,
+    /// The node's task spec (its inputs' cache entries), written by the coordinator.
+    #[arg(long, value_name = "FILE")]
+    inputs: PathBuf,
+    /// Where to write the outcome for the coordinator.
+    #[arg(long, value_name = "FILE")]
+    status: Option<PathBuf>,
+    /// Threads (default: every core).
+    #[arg(long, short = 'j')]
+    threads: Option<usize>,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -189,7 +245,10 @@ fn dispatch(cmd: Cmd, reg: &Registry) -> Result<ExitCode> {
                 Ok(gr) => gr,
                 Err(c) => return Ok(c),
             };
-            let report = run_graph(&graph, reg, &x, true)?;
+            let report = match run_graph(&graph, reg, &x, &g.set, true)? {
+                Ok(r) => r,
+                Err(c) => return Ok(c),
+            };
             Ok(if report.ok() { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }
         Cmd::Watch { g, x, debounce_ms } => {
@@ -210,7 +269,10 @@ fn dispatch(cmd: Cmd, reg: &Registry) -> Result<ExitCode> {
                         continue;
                     }
                 };
-                let report = run_graph(&graph, reg, &ExecArgs { no_export: true, ..x.clone() }, true)?;
+                let report = match run_graph(&graph, reg, &ExecArgs { no_export: true, ..x.clone() }, &set, true)? {
+                    Ok(r) => r,
+                    Err(c) => return Ok(c),
+                };
                 if !report.ok() {
                     failed += graph.expects.len().max(1);
                     println!("FAIL {}: the run failed", path.display());
@@ -322,7 +384,10 @@ fn dispatch(cmd: Cmd, reg: &Registry) -> Result<ExitCode> {
                 eprintln!("node `{node}` has no output `{p}`; its outputs are: {}", valid.join(", "));
                 return Ok(ExitCode::from(2));
             }
-            let report = run_graph(&graph, reg, &ExecArgs { no_export: true, ..x }, false)?;
+            let report = match run_graph(&graph, reg, &ExecArgs { no_export: true, ..x }, &g.set, false)? {
+                Ok(r) => r,
+                Err(c) => return Ok(c),
+            };
             let batch = match report.outputs.get(node, p) {
                 Ok(b) => b,
                 Err(e) => {
@@ -337,6 +402,7 @@ fn dispatch(cmd: Cmd, reg: &Registry) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Cache { cmd } => cache_cmd(cmd),
+        Cmd::Task(t) => task(t, reg),
     }
 }
 
@@ -353,8 +419,9 @@ impl watch::Runner for WatchRunner {
             eprintln!("[watch] run {cycle}: graph invalid; fix it and save again");
             return files.union(&self.last_good).cloned().collect();
         };
-        match run_graph(&graph, reg, &self.x, true) {
-            Ok(report) => {
+        match run_graph(&graph, reg, &self.x, &self.g.set, true) {
+            Ok(Err(_)) => eprintln!("[watch] run {cycle}: cannot run (see above)"),
+            Ok(Ok(report)) => {
                 let computed = report.computed();
                 eprintln!(
                     "[watch] run {cycle}: {} ({} computed: {})",
@@ -370,10 +437,33 @@ impl watch::Runner for WatchRunner {
     }
 }
 
-fn run_graph(graph: &Graph, reg: &Registry, x: &ExecArgs, loud: bool) -> Result<faceflow_engine::RunReport> {
+/// Runs a loaded graph as `faceflow run` does; `Err(code)` for a usage problem that has
+/// been printed (the Slurm executor without Slurm, say).
+fn run_graph(
+    graph: &Graph,
+    reg: &Registry,
+    x: &ExecArgs,
+    overrides: &[String],
+    loud: bool,
+) -> Result<Result<faceflow_engine::RunReport, ExitCode>> {
     let state = default_state_dir(&graph.path);
     let cache_dir = x.cache.clone().unwrap_or_else(|| state.join("cache"));
     let cache = Cache::open(&cache_dir).with_context(|| format!("opening cache {}", cache_dir.display()))?;
+    let kind = match x.executor {
+        Some(ExecutorArg::Local) => ExecutorKind::Local,
+        Some(ExecutorArg::Slurm) => ExecutorKind::Slurm,
+        None => graph.executor.unwrap_or(ExecutorKind::Local),
+    };
+    let executor = match kind {
+        ExecutorKind::Local => Executor::Local,
+        ExecutorKind::Slurm => match slurm_config(graph, x, overrides, &cache_dir)? {
+            Ok(cfg) => Executor::Slurm(cfg),
+            Err(msg) => {
+                eprintln!("error: {msg}");
+                return Ok(Err(ExitCode::from(2)));
+            }
+        },
+    };
     let cache = match fault_hook()? {
         Some(h) => cache.with_write_hook(h),
         None => cache,
@@ -390,6 +480,7 @@ fn run_graph(graph: &Graph, reg: &Registry, x: &ExecArgs, loud: bool) -> Result<
         previous,
         progress: sink.as_ref(),
         exports: !x.no_export,
+        executor,
     };
     let report = faceflow_engine::run(graph, reg, &opts);
     drop(sink);
@@ -412,7 +503,108 @@ fn run_graph(graph: &Graph, reg: &Registry, x: &ExecArgs, loud: bool) -> Result<
             report.record_path.as_ref().map(|p| format!(" (record: {})", p.display())).unwrap_or_default()
         );
     }
-    Ok(report)
+    Ok(Ok(report))
+}
+
+/// The Slurm executor's settings: the task command (this binary, the graph, the cache
+/// and the overrides, all absolute), partition and account, the run's folder under the
+/// cache, and the interrupt flag. `Err` when Slurm is not usable here.
+fn slurm_config(
+    graph: &Graph,
+    x: &ExecArgs,
+    overrides: &[String],
+    cache_dir: &Path,
+) -> Result<Result<SlurmConfig, String>> {
+    match std::process::Command::new("sbatch").arg("--version").output() {
+        Ok(o) if o.status.success() => {}
+        Ok(o) => {
+            return Ok(Err(format!(
+                "--executor slurm: `sbatch --version` failed: {}",
+                String::from_utf8_lossy(&o.stderr).trim()
+            )))
+        }
+        Err(e) => {
+            return Ok(Err(format!(
+                "--executor slurm: cannot run sbatch ({e}): Slurm's commands must be on PATH (docs/cluster.md)"
+            )))
+        }
+    }
+    let abs = |p: &Path| std::path::absolute(p).with_context(|| format!("resolving {}", p.display()));
+    let exe = std::env::current_exe().context("finding the faceflow binary for the Slurm tasks")?;
+    let cache_abs = abs(cache_dir)?;
+    let mut cmd = vec![
+        exe.display().to_string(),
+        "task".to_string(),
+        abs(&graph.path)?.display().to_string(),
+        "--cache".to_string(),
+        cache_abs.display().to_string(),
+    ];
+    for o in overrides {
+        cmd.push(format!("--set={o}"));
+    }
+    let stamp = faceflow_engine::record::iso8601(std::time::SystemTime::now()).replace([':', '-'], "");
+    let name: String =
+        graph.name.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect();
+    let work = cache_abs.join("slurm").join(format!("{name}-{stamp}-{}", std::process::id()));
+    let mut cfg = SlurmConfig::new(cmd, work);
+    cfg.partition = x.slurm_partition.clone();
+    cfg.account = x.slurm_account.clone();
+    cfg.sbatch_args = x.slurm_arg.clone();
+    for (var, field) in [("FACEFLOW_SLURM_SQUEUE_S", &mut cfg.squeue_every), ("FACEFLOW_SLURM_GRACE_S", &mut cfg.grace)]
+    {
+        if let Ok(v) = std::env::var(var) {
+            let secs: f64 = v
+                .parse()
+                .ok()
+                .filter(|s: &f64| s.is_finite() && *s >= 0.0)
+                .ok_or_else(|| anyhow!("{var}=`{v}`: expected seconds"))?;
+            *field = std::time::Duration::from_secs_f64(secs);
+        }
+    }
+    cfg.interrupt = interrupt::flag()?;
+    Ok(Ok(cfg))
+}
+
+/// `faceflow task`: one unit into the cache; the outcome also goes to `--status`.
+fn task(t: TaskArgs, reg: &Registry) -> Result<ExitCode> {
+    let who = match &t.partition {
+        Some(p) => format!("{}[{p}]", t.node),
+        None => t.node.clone(),
+    };
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+    println!("faceflow task: {who} of {} on {}, key {}", t.g.graph.display(), host.trim(), t.key);
+    let result = (|| -> std::result::Result<faceflow_engine::TaskOutcome, String> {
+        let graph = faceflow_engine::load(&t.g.graph, reg, &LoadOptions { overrides: t.g.set.clone() })
+            .map_err(|d| format!("the graph no longer loads:\n{d}"))?;
+        let text =
+            std::fs::read(&t.inputs).map_err(|e| format!("cannot read the task spec {}: {e}", t.inputs.display()))?;
+        let spec: TaskSpec = serde_json::from_slice(&text)
+            .map_err(|e| format!("the task spec {} is not valid: {e}", t.inputs.display()))?;
+        if spec.node != t.node {
+            return Err(format!("the task spec {} is for node `{}`, not `{}`", t.inputs.display(), spec.node, t.node));
+        }
+        let state = default_state_dir(&graph.path);
+        let cache_dir = t.cache.clone().unwrap_or_else(|| state.join("cache"));
+        let cache = Cache::open(&cache_dir).map_err(|e| format!("opening cache {}: {e}", cache_dir.display()))?;
+        let threads =
+            t.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)).max(1);
+        faceflow_engine::run_task(&graph, reg, &cache, &spec, t.partition.as_deref(), &t.key, threads)
+    })();
+    match &result {
+        Ok(faceflow_engine::TaskOutcome::Computed { ms }) => println!(
+            "faceflow task: {who}: computed in {:.2} s, peak memory {} MiB",
+            *ms as f64 / 1000.0,
+            faceflow_engine::slurm::peak_memory_mb().unwrap_or(0)
+        ),
+        Ok(faceflow_engine::TaskOutcome::Cached) => {
+            println!("faceflow task: {who}: already in the cache, nothing to do")
+        }
+        Err(e) => eprintln!("faceflow task: {who}: error: {e}"),
+    }
+    if let Some(path) = &t.status {
+        TaskStatus::of(&result).write(path).with_context(|| format!("writing the task status {}", path.display()))?;
+    }
+    Ok(if result.is_ok() { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
 
 /// Fault injection for the reliability tests (docs/reliability.md): with
@@ -563,6 +755,8 @@ fn cache_cmd(cmd: CacheCmd) -> Result<ExitCode> {
                 }
             }
             let tmp = cache.clean_tmp(3600);
+            // Slurm run folders kept for their logs, untouched for a week.
+            let slurm_runs = faceflow_engine::slurm::clean_run_dirs(&root, 7 * 24 * 3600);
             let mut removed = 0;
             if latest.is_empty() {
                 println!("no run records in {}: keeping every entry", runs.display());
@@ -574,7 +768,9 @@ fn cache_cmd(cmd: CacheCmd) -> Result<ExitCode> {
                     }
                 }
             }
-            println!("removed {removed} unused entries and {tmp} interrupted writes");
+            println!(
+                "removed {removed} unused entries, {tmp} interrupted writes and {slurm_runs} old Slurm run folders"
+            );
             Ok(ExitCode::SUCCESS)
         }
         CacheCmd::Clear(w) => {

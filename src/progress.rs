@@ -14,6 +14,9 @@ impl Progress for Lines {
     fn event(&self, e: &Event) {
         eprintln!("{}", describe(e));
     }
+    fn note(&self, message: &str) {
+        eprintln!("[faceflow] {message}");
+    }
 }
 
 fn describe(e: &Event) -> String {
@@ -29,7 +32,7 @@ fn describe(e: &Event) -> String {
             e.reason.as_deref().unwrap_or("")
         ),
         Outcome::Failed => format!("[faceflow] {who}: FAILED: {}", e.reason.as_deref().unwrap_or("")),
-        Outcome::Skipped => format!("[faceflow] {who}: skipped (an input failed)"),
+        Outcome::Skipped => format!("[faceflow] {who}: skipped ({})", e.reason.as_deref().unwrap_or("an input failed")),
     }
 }
 
@@ -62,6 +65,9 @@ impl Progress for Bars {
         if let Some(pb) = self.bars.lock().expect("bars").get(node) {
             pb.set_position((fraction * 1000.0) as u64);
         }
+    }
+    fn note(&self, message: &str) {
+        let _ = self.multi.println(format!("[faceflow] {message}"));
     }
     fn event(&self, e: &Event) {
         let bars = self.bars.lock().expect("bars");

@@ -7,9 +7,8 @@
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::mpsc;
-use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
@@ -24,11 +23,7 @@ pub trait Runner {
 
 /// Watches until Ctrl-C. `debounce` is how long changes are gathered before a rerun.
 pub fn watch(graph: &Path, reg: &Registry, debounce: Duration, mut runner: impl Runner) -> Result<()> {
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = Arc::clone(&stop);
-        ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
-    }
+    let stop = crate::interrupt::flag()?;
     let (tx, rx) = mpsc::channel();
     let mut debouncer =
         notify_debouncer_full::new_debouncer(debounce, None, tx).context("starting the file watcher")?;

@@ -104,6 +104,11 @@ fn a_finisher_wired_like_an_ordinary_node() {
 }
 
 #[test]
+fn bad_resource_requests_and_executor() {
+    check("bad_resources", "bad-param");
+}
+
+#[test]
 fn every_problem_is_reported_at_once() {
     let out = faceflow().args(["check", "tests/bad-graphs/many.toml"]).output().unwrap();
     let text = String::from_utf8_lossy(&out.stderr);
@@ -119,6 +124,9 @@ fn bad_overrides() {
         ("gne.frames=3", "there is no node `gne`; did you mean `gen`?"),
         ("gen.frames=-1", "out of range"),
         ("gen.colour=1", "has no parameter `colour`"),
+        ("gen.resources=4", "`resources` must be a table"),
+        ("gen.resources.cpus=0", "expected an integer in [1, 4096]"),
+        ("gen.resources.gpus=1", "unknown key `resources.gpus`"),
     ];
     for (set, want) in cases {
         let out = faceflow().args(["check", "tests/bad-graphs/ok.toml", "--set", set]).output().unwrap();
@@ -134,6 +142,10 @@ fn a_good_graph_checks_with_exit_zero_and_overrides_apply() {
     assert_eq!(out.status.code(), Some(0));
     let out = faceflow().args(["check", "tests/bad-graphs/ok.toml", "--set", "scaled.factor=0.5"]).output().unwrap();
     assert_eq!(out.status.code(), Some(0));
+    for set in ["scaled.resources.memory=\"8G\"", "scaled.resources={ cpus = 2, time = \"1:00:00\" }"] {
+        let out = faceflow().args(["check", "tests/bad-graphs/ok.toml", "--set", set]).output().unwrap();
+        assert_eq!(out.status.code(), Some(0), "--set {set}: {}", String::from_utf8_lossy(&out.stderr));
+    }
 }
 
 #[test]

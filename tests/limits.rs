@@ -155,6 +155,7 @@ fn a_write_error_fails_the_node_clearly_and_leaves_the_cache_consistent() {
         previous: None,
         progress: &Quiet,
         exports: true,
+        executor: Default::default(),
     };
     let r = faceflow_engine::run(&graph, &reg, &opts);
     assert!(!r.ok());

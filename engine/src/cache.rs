@@ -171,6 +171,27 @@ impl Cache {
         Lookup::Hit(m)
     }
 
+    /// Reads an entry's manifest without reading its files (their checksums are
+    /// verified when a port is loaded, [`Cache::load`]); `None` when there is no entry.
+    /// A Slurm task uses it for its inputs' entries, which the coordinator verified.
+    pub fn manifest(&self, key: &str) -> Result<Option<Manifest>, CacheError> {
+        let mpath = self.entry_dir(key).join("manifest.json");
+        let text = match fs::read(&mpath) {
+            Ok(t) => t,
+            Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(CacheError::Io { path: mpath, source: e }),
+        };
+        let m: Manifest = serde_json::from_slice(&text)
+            .map_err(|e| CacheError::Corrupt { key: key.to_string(), reason: format!("unreadable manifest: {e}") })?;
+        if m.key != key || m.format != FORMAT {
+            return Err(CacheError::Corrupt {
+                key: key.to_string(),
+                reason: "manifest names another key or format".into(),
+            });
+        }
+        Ok(Some(m))
+    }
+
     fn corrupt(&self, key: &str, reason: String) -> Lookup {
         self.remove(key);
         Lookup::Corrupt(reason)

@@ -20,6 +20,14 @@ pub fn op_markdown(reg: &Registry, name: &str) -> Option<String> {
             Partition::PerSubject => "Runs once per subject; each subject is cached on its own.",
         }
     ));
+    if !op.sink() && !op.finisher() {
+        // Sinks and finishers always run in the coordinating process.
+        s.truncate(s.len() - 2);
+        s.push_str(&format!(
+            " With the Slurm executor each of its tasks asks for {} (a node's `resources` changes that).\n\n",
+            op.resources()
+        ));
+    }
     let ins = op.inputs();
     if !ins.is_empty() {
         s.push_str("Inputs:\n\n| port | kind | required | what |\n|---|---|---|---|\n");

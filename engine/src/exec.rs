@@ -11,6 +11,8 @@ use std::sync::mpsc;
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Instant;
 
+use serde::{Deserialize, Serialize};
+
 use arrow_array::RecordBatch;
 
 use crate::cache::{Cache, CacheError, Lookup, Manifest};
@@ -64,11 +66,70 @@ pub trait Progress: Sync {
     fn event(&self, event: &Event) {
         let _ = event;
     }
+    /// A message about the run as a whole (e.g. a Slurm array submitted).
+    fn note(&self, message: &str) {
+        let _ = message;
+    }
 }
 
 /// A progress sink that ignores everything.
 pub struct Quiet;
 impl Progress for Quiet {}
+
+/// Where the nodes of a run compute, as graph files and `--executor` name it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExecutorKind {
+    /// In this process, on `--threads` threads.
+    Local,
+    /// As Slurm job arrays (see [`crate::slurm`]).
+    Slurm,
+}
+
+impl ExecutorKind {
+    /// The names graph files and the command line use.
+    pub const NAMES: [&'static str; 2] = ["local", "slurm"];
+
+    /// The kind a name stands for.
+    pub fn parse(s: &str) -> Option<ExecutorKind> {
+        match s {
+            "local" => Some(ExecutorKind::Local),
+            "slurm" => Some(ExecutorKind::Slurm),
+            _ => None,
+        }
+    }
+
+    /// Its name.
+    pub fn name(self) -> &'static str {
+        match self {
+            ExecutorKind::Local => "local",
+            ExecutorKind::Slurm => "slurm",
+        }
+    }
+}
+
+/// Where the nodes of a run compute.
+#[derive(Debug, Default)]
+pub enum Executor {
+    /// Everything in this process, on `threads` threads.
+    #[default]
+    Local,
+    /// Every unit (a subject of a per-subject node, or a whole node) of the nodes that
+    /// compute into the cache as tasks of Slurm job arrays, each running
+    /// `faceflow task` for exactly one unit ([`run_task`]); this process submits the
+    /// units as their inputs become ready, waits for them and reads their entries from
+    /// the shared cache. Sinks, finishers, exports and nodes that read a sink's output
+    /// run here.
+    Slurm(crate::slurm::SlurmConfig),
+}
+
+impl Executor {
+    fn interrupted(&self) -> bool {
+        match self {
+            Executor::Local => false,
+            Executor::Slurm(c) => c.interrupted(),
+        }
+    }
+}
 
 /// How to run.
 pub struct RunOptions<'a> {
@@ -85,6 +146,8 @@ pub struct RunOptions<'a> {
     pub progress: &'a dyn Progress,
     /// Whether to write the `[[export]]` files.
     pub exports: bool,
+    /// Where nodes compute.
+    pub executor: Executor,
 }
 
 /// The result of a run.
@@ -313,9 +376,15 @@ struct Unit {
     key: String,
 }
 
-type Done = (usize, Result<NodeDone, String>);
+/// What a worker (a local node's thread, or the Slurm driver) reports back.
+pub(crate) enum Done {
+    /// A node computed in this process.
+    Local(usize, Box<Result<NodeDone, String>>),
+    /// Every submitted unit of a node has finished on the cluster.
+    Remote(usize, Vec<crate::slurm::UnitReport>),
+}
 
-struct NodeDone {
+pub(crate) struct NodeDone {
     ports: Vec<Arc<PortState>>,
     record: NodeRecord,
 }
@@ -352,23 +421,53 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
     let mut to_launch: Vec<(usize, Plan)> = Vec::new();
     let mut used_threads = 0usize;
     let mut running: BTreeMap<usize, usize> = BTreeMap::new();
+    // With the Slurm executor: which nodes go to the cluster (those that compute into
+    // the cache and read no sink's in-memory output), and the plans of those submitted.
+    let slurm = match &opts.executor {
+        Executor::Slurm(cfg) => Some(cfg),
+        Executor::Local => None,
+    };
+    let remote: Vec<bool> = graph
+        .nodes
+        .iter()
+        .map(|nd| {
+            slurm.is_some()
+                && !nd.op.sink()
+                && !nd.op.finisher()
+                && !nd.inputs.values().any(|(j, _)| graph.nodes[*j].op.sink())
+        })
+        .collect();
+    let mut submitted: BTreeMap<usize, (Plan, Instant)> = BTreeMap::new();
 
     std::thread::scope(|scope| {
         let (tx, rx) = mpsc::channel::<Done>();
+        let emit = &emit;
+        let to_driver = slurm.map(|cfg| {
+            let (btx, brx) = mpsc::channel::<Vec<crate::slurm::Submission>>();
+            let tx = tx.clone();
+            let progress = opts.progress;
+            let root = opts.cache.root();
+            scope.spawn(move || crate::slurm::drive(cfg, &graph.name, root, brx, tx, emit, progress));
+            btx
+        });
         loop {
+            let interrupted = opts.executor.interrupted();
+            let mut to_submit: Vec<crate::slurm::Submission> = Vec::new();
             // Plan ready nodes; finish the fully cached ones right here.
             while let Some(i) = ready.pop_first() {
                 let node = &graph.nodes[i];
-                if node.inputs.values().any(|(j, _)| failed[*j]) {
+                let input_failed = node.inputs.values().any(|(j, _)| failed[*j]);
+                if input_failed || interrupted {
                     failed[i] = true;
+                    let why = if input_failed { "an input failed" } else { "the run was interrupted" };
                     emit(Event {
                         node: node.id.clone(),
                         partition: None,
                         outcome: Outcome::Skipped,
-                        reason: Some("an input failed".into()),
+                        reason: Some(why.into()),
                         wall_ms: 0,
                     });
-                    records[i] = Some(NodeRecord::skipped(node));
+                    records[i] = Some(NodeRecord::skipped(node, why));
                     for &d in &dependents[i] {
                         waiting[d] -= 1;
                         if waiting[d] == 0 {
@@ -438,14 +537,44 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
                         } else {
                             for (u, h) in plan.units.iter().zip(&hits) {
                                 if let Lookup::Corrupt(reason) = h {
-                                    let who = match &u.subject {
-                                        Some(s) => format!("{}[{s}]", node.id),
-                                        None => node.id.clone(),
-                                    };
-                                    corrupt_all.push((who, reason.clone()));
+                                    corrupt_all.push((unit_name(node, u.subject.as_deref()), reason.clone()));
                                 }
                             }
-                            to_launch.push((i, plan));
+                            if remote[i] {
+                                let prev =
+                                    opts.previous.as_ref().and_then(|r| r.nodes.iter().find(|x| x.node == node.id));
+                                let sub = submission(graph, i, node, &plan, &hits, &inputs, prev, &corrupt_all, emit);
+                                opts.progress.started(&node.id, plan.units.len());
+                                to_submit.push(sub);
+                                running.insert(i, 0);
+                                submitted.insert(i, (plan, Instant::now()));
+                            } else {
+                                to_launch.push((i, plan));
+                            }
+                        }
+                    }
+                }
+            }
+            if let (Some(btx), false) = (&to_driver, to_submit.is_empty()) {
+                // The driver lives as long as this loop; a send cannot fail.
+                let _ = btx.send(to_submit);
+            }
+            if interrupted {
+                for (i, _) in to_launch.drain(..) {
+                    failed[i] = true;
+                    let node = &graph.nodes[i];
+                    emit(Event {
+                        node: node.id.clone(),
+                        partition: None,
+                        outcome: Outcome::Skipped,
+                        reason: Some("the run was interrupted".into()),
+                        wall_ms: 0,
+                    });
+                    records[i] = Some(NodeRecord::skipped(node, "the run was interrupted"));
+                    for &d in &dependents[i] {
+                        waiting[d] -= 1;
+                        if waiting[d] == 0 {
+                            ready.insert(d);
                         }
                     }
                 }
@@ -467,7 +596,6 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
                     .filter(|(w, _)| w == &node.id || w.starts_with(&format!("{}[", node.id)))
                     .cloned()
                     .collect();
-                let emit = &emit;
                 scope.spawn(move || {
                     let r = compute_node(
                         node,
@@ -481,7 +609,7 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
                         &corrupt_here,
                         emit,
                     );
-                    let _ = tx.send((i, r));
+                    let _ = tx.send(Done::Local(i, Box::new(r)));
                 });
             }
             if running.is_empty() && ready.is_empty() && to_launch.is_empty() {
@@ -490,7 +618,13 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
             if running.is_empty() {
                 continue;
             }
-            let (i, res) = rx.recv().expect("workers report");
+            let (i, res) = match rx.recv().expect("workers report") {
+                Done::Local(i, res) => (i, *res),
+                Done::Remote(i, reports) => {
+                    let (plan, t0) = submitted.remove(&i).expect("a submitted node reports once");
+                    (i, finish_remote(&graph.nodes[i], &plan, &reports, &opts.cache, t0))
+                }
+            };
             used_threads -= running.remove(&i).unwrap_or(0);
             let node = &graph.nodes[i];
             match res {
@@ -514,8 +648,21 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
     });
 
     // Finishers, one at a time, in graph order, each with every thread of the run.
+    let interrupted = opts.executor.interrupted();
     for i in (0..n).filter(|&i| finisher[i]) {
         let node = &graph.nodes[i];
+        if interrupted {
+            failed[i] = true;
+            emit(Event {
+                node: node.id.clone(),
+                partition: None,
+                outcome: Outcome::Skipped,
+                reason: Some("the run was interrupted".into()),
+                wall_ms: 0,
+            });
+            records[i] = Some(NodeRecord::skipped(node, "the run was interrupted"));
+            continue;
+        }
         let view = RunView {
             graph: graph.name.clone(),
             graph_path: graph.path.clone(),
@@ -552,7 +699,7 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
     // Exports.
     let outputs = collect_outputs(graph, &states, &opts.cache);
     let mut exported = Vec::new();
-    if opts.exports {
+    if opts.exports && !interrupted {
         for ex in &graph.exports {
             let node = &graph.nodes[ex.node];
             if failed[ex.node] {
@@ -727,16 +874,18 @@ fn plan_node(node: &Node, inputs: &BTreeMap<String, Arc<PortState>>) -> Result<P
 }
 
 fn port_states(node: &Node, plan: &Plan, manifests: Vec<Manifest>) -> Vec<Arc<PortState>> {
+    let entries = plan.units.iter().map(|u| u.subject.clone()).zip(manifests).collect();
+    port_states_from(node, plan.partitioned, entries)
+}
+
+/// The output ports of a node from its entries: one whole entry, or one per subject.
+fn port_states_from(node: &Node, partitioned: bool, entries: Vec<(Option<String>, Manifest)>) -> Vec<Arc<PortState>> {
     node.output_decls
         .iter()
         .map(|d| {
-            if plan.partitioned {
-                let parts: Vec<(String, Manifest)> = plan
-                    .units
-                    .iter()
-                    .zip(manifests.iter())
-                    .map(|(u, m)| (u.subject.clone().unwrap_or_default(), m.clone()))
-                    .collect();
+            if partitioned {
+                let parts: Vec<(String, Manifest)> =
+                    entries.iter().map(|(s, m)| (s.clone().unwrap_or_default(), m.clone())).collect();
                 let mut h = KeyHasher::new("port-parts");
                 h.str(&d.name);
                 h.usize(parts.len());
@@ -762,7 +911,7 @@ fn port_states(node: &Node, plan: &Plan, manifests: Vec<Manifest>) -> Vec<Arc<Po
                     loaded: OnceLock::new(),
                 })
             } else {
-                let m = manifests[0].clone();
+                let m = entries[0].1.clone();
                 let mut h = KeyHasher::new("port");
                 h.str(&m.key);
                 h.str(&d.name);
@@ -786,6 +935,11 @@ fn why(prev: Option<&NodeRecord>, node: &Node, plan: &Plan, corrupt: Option<&Str
     let Some(p) = prev else {
         return "not in cache (no previous run of this node)".into();
     };
+    match p.outcome {
+        Outcome::Failed => return "it failed in the previous run".into(),
+        Outcome::Skipped => return "it was skipped in the previous run".into(),
+        _ => {}
+    }
     if p.op_version != node.op.version() {
         return format!("op version changed ({} -> {})", p.op_version, node.op.version());
     }
@@ -826,76 +980,46 @@ fn compute_node(
     let mut computed_ms = 0;
     let mut computed_any = false;
     for (ui, unit) in plan.units.iter().enumerate() {
-        let who = match &unit.subject {
-            Some(s) => format!("{}[{s}]", node.id),
-            None => node.id.clone(),
-        };
-        // One computation per key across processes.
-        let _lock = cache.lock(&unit.key).map_err(|e| e.to_string())?;
-        if let Lookup::Hit(m) = cache.lookup(&unit.key) {
-            emit(Event {
-                node: node.id.clone(),
-                partition: unit.subject.clone(),
-                outcome: Outcome::Cached,
-                reason: None,
-                wall_ms: 0,
-            });
-            manifests.push(m);
-            continue;
-        }
-        let reason = why(prev, node, plan, corrupt.iter().find(|(w, _)| w == &who).map(|(_, r)| r));
-        let u0 = Instant::now();
-        let mut tables = BTreeMap::new();
-        for (port, st) in inputs {
-            let whole = node.input_decls.iter().any(|d| d.whole && &d.name == port);
-            let b = match &unit.subject {
-                Some(s) if st.digests.is_some() && !whole => st.load_part(cache, s),
-                _ => st.load(cache),
-            }
-            .map_err(|e| format!("input `{port}`: {e}"))?;
-            tables.insert(port.clone(), b);
-        }
-        let inputs_v = Inputs::new(tables);
+        let who = unit_name(node, unit.subject.as_deref());
+        let reason = || why(prev, node, plan, corrupt.iter().find(|(w, _)| w == &who).map(|(_, r)| r));
         let node_id = node.id.clone();
         let frac = move |f: f64| progress.progress(&node_id, (ui as f64 + f) / todo as f64);
-        let ctx = RunCtx {
-            node: &node.id,
-            params: &node.params,
-            threads,
-            partition: unit.subject.as_deref(),
-            progress: &frac,
-            run: None,
-        };
-        let result = run_guarded(node, &ctx, &inputs_v, &pool);
-        let outputs = match result {
-            Ok(o) => o,
-            Err(e) => {
-                let msg = format!("node `{who}` (op `{}`) failed: {}", node.op.name(), e.message);
+        match compute_unit(node, registry, unit, inputs, cache, threads, &frac, &pool) {
+            Ok(UnitDone::Cached(m)) => {
                 emit(Event {
                     node: node.id.clone(),
                     partition: unit.subject.clone(),
-                    outcome: Outcome::Failed,
-                    reason: Some(msg.clone()),
-                    wall_ms: u0.elapsed().as_millis() as u64,
+                    outcome: Outcome::Cached,
+                    reason: None,
+                    wall_ms: 0,
                 });
-                return Err(msg);
+                manifests.push(m);
             }
-        };
-        let ports = check_outputs(node, registry, &who, &outputs)?;
-        let ms = u0.elapsed().as_millis() as u64;
-        computed_ms += ms;
-        computed_any = true;
-        let m = cache
-            .store(&unit.key, node.op.name(), &node.id, unit.subject.as_deref(), &ports, ms)
-            .map_err(|e| format!("node `{who}`: cannot store result: {e}"))?;
-        emit(Event {
-            node: node.id.clone(),
-            partition: unit.subject.clone(),
-            outcome: Outcome::Computed,
-            reason: Some(reason),
-            wall_ms: ms,
-        });
-        manifests.push(m);
+            Ok(UnitDone::Computed(m, ms)) => {
+                computed_ms += ms;
+                computed_any = true;
+                emit(Event {
+                    node: node.id.clone(),
+                    partition: unit.subject.clone(),
+                    outcome: Outcome::Computed,
+                    reason: Some(reason()),
+                    wall_ms: ms,
+                });
+                manifests.push(m);
+            }
+            Err(UnitError { message, op_ms }) => {
+                if let Some(ms) = op_ms {
+                    emit(Event {
+                        node: node.id.clone(),
+                        partition: unit.subject.clone(),
+                        outcome: Outcome::Failed,
+                        reason: Some(message.clone()),
+                        wall_ms: ms,
+                    });
+                }
+                return Err(message);
+            }
+        }
     }
     let ports = port_states(node, plan, manifests.clone());
     let record = NodeRecord::finished(
@@ -909,6 +1033,318 @@ fn compute_node(
         computed_any,
     );
     Ok(NodeDone { ports, record })
+}
+
+/// What a task needs besides the graph file to compute a unit of one node: the node
+/// and, for each input port, the producing node's cache entries (whole, or one per
+/// subject) as the coordinator found them. The task rebuilds its inputs from these
+/// entries and recomputes the unit's key from them with the same code as the
+/// coordinator, so a task never computes under a key the coordinator did not ask for.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskSpec {
+    /// Node id.
+    pub node: String,
+    /// Input port -> where its table is.
+    pub inputs: BTreeMap<String, InputSpec>,
+}
+
+/// One input of a [`TaskSpec`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InputSpec {
+    /// `node.port` it is wired to.
+    pub from: String,
+    /// Whether the producer stores one entry per subject.
+    pub partitioned: bool,
+    /// The producer's entries: (subject, key), or one (None, key).
+    pub entries: Vec<(Option<String>, String)>,
+}
+
+/// What [`run_task`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase", tag = "outcome")]
+pub enum TaskOutcome {
+    /// The entry was already in the cache: nothing to do.
+    Cached,
+    /// Computed and stored.
+    Computed {
+        /// Compute time, ms.
+        ms: u64,
+    },
+}
+
+/// Computes exactly one unit (node `spec.node`, subject `partition`; `None` for a
+/// whole node) into the cache, as a Slurm task does (`faceflow task`): the inputs come
+/// from the entries named in `spec`, the key is computed as in [`run`] and must equal
+/// `key`, the one the coordinator submitted. An entry already in the cache (the task
+/// ran before, or another process computed it) is left as it is.
+///
+/// # Errors
+///
+/// A message naming the node and subject: the graph no longer has the node or its
+/// wiring changed, an input entry is missing, the key differs (the graph file, a file
+/// the node reads or faceflow changed since submission), or the op failed.
+pub fn run_task(
+    graph: &Graph,
+    registry: &Registry,
+    cache: &Cache,
+    spec: &TaskSpec,
+    partition: Option<&str>,
+    key: &str,
+    threads: usize,
+) -> Result<TaskOutcome, String> {
+    let changed = "the graph file changed since this task was submitted; rerun the graph";
+    let node = graph
+        .nodes
+        .iter()
+        .find(|n| n.id == spec.node)
+        .ok_or_else(|| format!("the graph has no node `{}`: {changed}", spec.node))?;
+    let who = unit_name(node, partition);
+    let _span = tracing::info_span!("task", unit = %who, op = node.op.name()).entered();
+    let wired: BTreeMap<&str, String> =
+        node.inputs.iter().map(|(p, (j, sp))| (p.as_str(), format!("{}.{sp}", graph.nodes[*j].id))).collect();
+    let asked: BTreeMap<&str, String> = spec.inputs.iter().map(|(p, s)| (p.as_str(), s.from.clone())).collect();
+    if wired != asked {
+        return Err(format!(
+            "node `{who}`: its inputs are {wired:?} in the graph file but {asked:?} in the task: {changed}"
+        ));
+    }
+    let mut inputs = BTreeMap::new();
+    for (port, is) in &spec.inputs {
+        let (j, sp) = &node.inputs[port];
+        let producer = &graph.nodes[*j];
+        let mut entries = Vec::with_capacity(is.entries.len());
+        for (subject, k) in &is.entries {
+            let m = cache
+                .manifest(k)
+                .map_err(|e| format!("node `{who}`: input `{port}` (`{}`): {e}", is.from))?
+                .ok_or_else(|| {
+                    format!(
+                        "node `{who}`: input `{port}` (`{}`): entry {k}{} is not in the cache at {}",
+                        is.from,
+                        subject.as_ref().map(|s| format!(" of subject {s}")).unwrap_or_default(),
+                        cache.root().display()
+                    )
+                })?;
+            entries.push((subject.clone(), m));
+        }
+        if entries.is_empty() {
+            return Err(format!("node `{who}`: input `{port}` (`{}`) names no entries", is.from));
+        }
+        let st = port_states_from(producer, is.partitioned, entries)
+            .into_iter()
+            .find(|p| &p.port == sp)
+            .ok_or_else(|| format!("node `{who}`: `{}` has no output `{sp}`: {changed}", producer.id))?;
+        inputs.insert(port.clone(), st);
+    }
+    let plan = plan_node(node, &inputs).map_err(|e| format!("node `{who}`: {e}"))?;
+    let unit = plan.units.iter().find(|u| u.subject.as_deref() == partition).ok_or_else(|| {
+        let have: Vec<String> =
+            plan.units.iter().map(|u| u.subject.clone().unwrap_or_else(|| "(whole)".into())).collect();
+        format!("node `{}` has no partition {}; it has: {}", node.id, partition.unwrap_or("(whole)"), have.join(", "))
+    })?;
+    if unit.key != key {
+        return Err(format!(
+            "node `{who}`: the key computed here ({}) is not the one submitted ({key}): the graph file, a file \
+             the node reads or the faceflow binary changed since submission; rerun the graph",
+            unit.key
+        ));
+    }
+    let pool = node_pool(threads)?;
+    match compute_unit(node, registry, unit, &inputs, cache, threads, &|_| {}, &pool) {
+        Ok(UnitDone::Cached(_)) => Ok(TaskOutcome::Cached),
+        Ok(UnitDone::Computed(_, ms)) => Ok(TaskOutcome::Computed { ms }),
+        Err(e) => Err(e.message),
+    }
+}
+
+/// The submission of a node's missing units to the cluster (units already cached are
+/// reported as such here).
+#[allow(clippy::too_many_arguments)]
+fn submission(
+    graph: &Graph,
+    index: usize,
+    node: &Node,
+    plan: &Plan,
+    hits: &[Lookup],
+    inputs: &BTreeMap<String, Arc<PortState>>,
+    prev: Option<&NodeRecord>,
+    corrupt: &[(String, String)],
+    emit: &(dyn Fn(Event) + Sync),
+) -> crate::slurm::Submission {
+    let mut units = Vec::new();
+    for (u, h) in plan.units.iter().zip(hits) {
+        if matches!(h, Lookup::Hit(_)) {
+            emit(Event {
+                node: node.id.clone(),
+                partition: u.subject.clone(),
+                outcome: Outcome::Cached,
+                reason: None,
+                wall_ms: 0,
+            });
+            continue;
+        }
+        let who = unit_name(node, u.subject.as_deref());
+        let reason = why(prev, node, plan, corrupt.iter().find(|(w, _)| w == &who).map(|(_, r)| r));
+        units.push(crate::slurm::SubUnit { subject: u.subject.clone(), key: u.key.clone(), reason });
+    }
+    let spec = TaskSpec {
+        node: node.id.clone(),
+        inputs: inputs
+            .iter()
+            .map(|(port, st)| {
+                let (j, sp) = &node.inputs[port];
+                let (partitioned, entries) = match &st.source {
+                    Source::Whole(m) => (false, vec![(None, m.key.clone())]),
+                    Source::Parts(parts) => {
+                        (true, parts.iter().map(|(s, m)| (Some(s.clone()), m.key.clone())).collect())
+                    }
+                    // Nodes that read a sink's output are not submitted.
+                    Source::Memory => (false, Vec::new()),
+                };
+                (port.clone(), InputSpec { from: format!("{}.{sp}", graph.nodes[*j].id), partitioned, entries })
+            })
+            .collect(),
+    };
+    crate::slurm::Submission {
+        index,
+        node: node.id.clone(),
+        op: node.op.name().to_string(),
+        resources: node.resources,
+        spec,
+        units,
+    }
+}
+
+/// A submitted node once all its units have finished on the cluster: its entries
+/// read back from the cache (verified), or every failed unit's message.
+fn finish_remote(
+    node: &Node,
+    plan: &Plan,
+    reports: &[crate::slurm::UnitReport],
+    cache: &Cache,
+    t0: Instant,
+) -> Result<NodeDone, String> {
+    let errors: Vec<&str> = reports.iter().filter_map(|r| r.result.as_ref().err().map(String::as_str)).collect();
+    if !errors.is_empty() {
+        return Err(errors.join("\n"));
+    }
+    let mut manifests = Vec::with_capacity(plan.units.len());
+    for u in &plan.units {
+        match cache.lookup(&u.key) {
+            Lookup::Hit(m) => manifests.push(m),
+            other => {
+                return Err(format!(
+                    "node `{}`: its task finished but entry {} is {} in the cache at {}: do the compute nodes \
+                     share this cache folder?",
+                    unit_name(node, u.subject.as_deref()),
+                    u.key,
+                    match other {
+                        Lookup::Corrupt(why) => format!("corrupt ({why})"),
+                        _ => "missing".to_string(),
+                    },
+                    cache.root().display()
+                ))
+            }
+        }
+    }
+    let computed: Vec<u64> = reports
+        .iter()
+        .filter_map(|r| match r.result {
+            Ok(TaskOutcome::Computed { ms }) => Some(ms),
+            _ => None,
+        })
+        .collect();
+    let ports = port_states(node, plan, manifests.clone());
+    let record = NodeRecord::finished(
+        node,
+        &plan_keys(plan),
+        &plan.params_hash,
+        &plan.input_keys,
+        &manifests,
+        t0.elapsed().as_millis() as u64,
+        computed.iter().sum(),
+        !computed.is_empty(),
+    );
+    Ok(NodeDone { ports, record })
+}
+
+/// `node` or `node[subject]`, as messages and events name a unit.
+pub(crate) fn unit_name(node: &Node, subject: Option<&str>) -> String {
+    match subject {
+        Some(s) => format!("{}[{s}]", node.id),
+        None => node.id.clone(),
+    }
+}
+
+/// What became of one unit (a whole node, or one subject of a per-subject node).
+enum UnitDone {
+    /// Its entry was already in the cache (another process computed it).
+    Cached(Manifest),
+    /// Computed and stored, in this many ms.
+    Computed(Manifest, u64),
+}
+
+/// Why a unit failed; `op_ms` is set when the op itself failed (after running that long).
+struct UnitError {
+    message: String,
+    op_ms: Option<u64>,
+}
+
+impl From<String> for UnitError {
+    fn from(message: String) -> Self {
+        UnitError { message, op_ms: None }
+    }
+}
+
+/// Computes one unit into the cache under its key's lock, unless the entry is there.
+/// The same code runs in the local executor and in a Slurm task.
+#[allow(clippy::too_many_arguments)]
+fn compute_unit(
+    node: &Node,
+    registry: &Registry,
+    unit: &Unit,
+    inputs: &BTreeMap<String, Arc<PortState>>,
+    cache: &Cache,
+    threads: usize,
+    progress: &(dyn Fn(f64) + Sync),
+    pool: &rayon::ThreadPool,
+) -> Result<UnitDone, UnitError> {
+    let who = unit_name(node, unit.subject.as_deref());
+    // One computation per key across processes.
+    let _lock = cache.lock(&unit.key).map_err(|e| e.to_string())?;
+    if let Lookup::Hit(m) = cache.lookup(&unit.key) {
+        return Ok(UnitDone::Cached(m));
+    }
+    let u0 = Instant::now();
+    let mut tables = BTreeMap::new();
+    for (port, st) in inputs {
+        let whole = node.input_decls.iter().any(|d| d.whole && &d.name == port);
+        let b = match &unit.subject {
+            Some(s) if st.digests.is_some() && !whole => st.load_part(cache, s),
+            _ => st.load(cache),
+        }
+        .map_err(|e| format!("input `{port}`: {e}"))?;
+        tables.insert(port.clone(), b);
+    }
+    let inputs_v = Inputs::new(tables);
+    let ctx = RunCtx {
+        node: &node.id,
+        params: &node.params,
+        threads,
+        partition: unit.subject.as_deref(),
+        progress,
+        run: None,
+    };
+    let outputs = run_guarded(node, &ctx, &inputs_v, pool).map_err(|e| UnitError {
+        message: format!("node `{who}` (op `{}`) failed: {}", node.op.name(), e.message),
+        op_ms: Some(u0.elapsed().as_millis() as u64),
+    })?;
+    let ports = check_outputs(node, registry, &who, &outputs)?;
+    let ms = u0.elapsed().as_millis() as u64;
+    let m = cache
+        .store(&unit.key, node.op.name(), &node.id, unit.subject.as_deref(), &ports, ms)
+        .map_err(|e| format!("node `{who}`: cannot store result: {e}"))?;
+    Ok(UnitDone::Computed(m, ms))
 }
 
 use crate::cache::PortData as PortRow;

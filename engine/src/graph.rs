@@ -12,8 +12,9 @@ use std::path::{Component, Path, PathBuf};
 use std::sync::Arc;
 
 use crate::diag::{nearest, DiagKind, Diagnostic, Diagnostics, Location, SourceFile};
+use crate::exec::ExecutorKind;
 use crate::hash::KeyHasher;
-use crate::op::{Op, ParamDecl, ParamTy, Params, PathRole, PortDecl};
+use crate::op::{Op, ParamDecl, ParamTy, Params, PathRole, PortDecl, Resources};
 use crate::registry::Registry;
 use crate::spanned::{self, SEntry, SKind};
 
@@ -35,6 +36,9 @@ pub struct Graph {
     pub expects: Vec<crate::expect::Expect>,
     /// Hash of the whole checked graph (ops, versions, parameters, wiring).
     pub hash: String,
+    /// `[graph] executor`: where the graph asks to be run (`--executor` overrides it).
+    /// Not part of the hash: it changes no output.
+    pub executor: Option<ExecutorKind>,
 }
 
 /// One node of a checked graph.
@@ -53,6 +57,9 @@ pub struct Node {
     pub inputs: BTreeMap<String, (usize, String)>,
     /// Files and folders the node reads (input path parameters), resolved.
     pub reads: Vec<PathBuf>,
+    /// What one run of it asks a cluster scheduler for: the op's defaults with the
+    /// node's `resources` table applied. Not part of any key.
+    pub resources: Resources,
     /// Where the node is defined.
     pub loc: Location,
 }
@@ -113,6 +120,7 @@ type Resolved = (Arc<dyn Op>, Params, Vec<PortDecl>, Vec<PortDecl>, Vec<PathBuf>
 #[derive(Default)]
 struct FileDefs {
     name: Option<String>,
+    executor: Option<(String, Location)>,
     nodes: Vec<RawNode>,
     exports: Vec<RawTable>,
     expects: Vec<RawTable>,
@@ -128,6 +136,8 @@ struct RawNode {
     inputs: Vec<(String, String, Location, Location)>,
     /// name -> (value, key location, value location, folder of the defining file)
     params: BTreeMap<String, (toml::Value, Location, Location, PathBuf)>,
+    /// `resources = { ... }`: name -> (value, key location, value location)
+    resources: BTreeMap<String, (toml::Value, Location, Location)>,
 }
 
 struct Loader {
@@ -204,8 +214,16 @@ impl Loader {
                                     "`graph.include` must be an array of paths",
                                 ),
                             },
+                            "executor" => match e.value.as_str() {
+                                Some(s) => own.executor = Some((s.to_string(), loc(&e.value.span))),
+                                None => self.diag(
+                                    DiagKind::BadParam,
+                                    loc(&e.value.span),
+                                    "`graph.executor` must be a string: \"local\" or \"slurm\"",
+                                ),
+                            },
                             other => {
-                                let near = nearest(other, ["name", "include"]);
+                                let near = nearest(other, ["name", "include", "executor"]);
                                 self.diag(
                                     DiagKind::UnknownKey,
                                     loc(&e.key_span),
@@ -303,6 +321,9 @@ impl Loader {
             if merged.name.is_none() {
                 merged.name = sub.name;
             }
+            if merged.executor.is_none() {
+                merged.executor = sub.executor;
+            }
         }
         stack.pop();
         for n in own.nodes {
@@ -316,6 +337,7 @@ impl Loader {
                     base.inputs.push((port, from, kl, l));
                 }
                 base.params.extend(n.params);
+                base.resources.extend(n.resources);
                 base.loc = n.loc;
                 base.from_include = false;
             } else {
@@ -326,6 +348,9 @@ impl Loader {
         merged.expects.extend(own.expects);
         if own.name.is_some() {
             merged.name = own.name;
+        }
+        if own.executor.is_some() {
+            merged.executor = own.executor;
         }
         Some(merged)
     }
@@ -347,6 +372,7 @@ impl Loader {
             op: None,
             inputs: Vec::new(),
             params: BTreeMap::new(),
+            resources: BTreeMap::new(),
         };
         for e in entries {
             match e.key.as_str() {
@@ -385,6 +411,23 @@ impl Loader {
                         DiagKind::UnknownPort,
                         loc(&e.value.span),
                         "`in` must be a table: in = { port = \"node.port\" }",
+                    ),
+                },
+                "resources" => match e.value.as_table() {
+                    Some(items) => {
+                        for r in items {
+                            node.resources
+                                .insert(r.key.clone(), (r.value.to_value(), loc(&r.key_span), loc(&r.value.span)));
+                        }
+                    }
+                    None => self.diag(
+                        DiagKind::BadParam,
+                        loc(&e.value.span),
+                        format!(
+                            "`resources` of node `{}` must be a table: resources = {{ cpus = 4, memory = \"8G\", \
+                             time = \"2:00:00\" }}",
+                            n.key
+                        ),
                     ),
                 },
                 _ => {
@@ -430,6 +473,26 @@ impl Loader {
                 );
                 continue;
             };
+            // `--set NODE.resources={ cpus = 4 }` or `--set NODE.resources.cpus=4`.
+            if param == "resources" {
+                match value {
+                    toml::Value::Table(t) => {
+                        for (k, v) in t {
+                            node.resources.insert(k, (v, cli.clone(), cli.clone()));
+                        }
+                    }
+                    _ => self.diag(
+                        DiagKind::BadOverride,
+                        cli,
+                        format!("`--set {o}`: `resources` must be a table, e.g. {node_id}.resources={{cpus=4}}"),
+                    ),
+                }
+                continue;
+            }
+            if let Some(r) = param.strip_prefix("resources.") {
+                node.resources.insert(r.to_string(), (value, cli.clone(), cli));
+                continue;
+            }
             node.params.insert(param.to_string(), (value, cli.clone(), cli, self.main_dir.clone()));
         }
     }
@@ -438,10 +501,28 @@ impl Loader {
         let ids: BTreeMap<String, usize> = defs.nodes.iter().enumerate().map(|(i, n)| (n.id.clone(), i)).collect();
         let mut resolved: Vec<Option<Resolved>> = Vec::new();
 
-        // Pass 1: ops, parameters, ports of every node.
+        // Pass 1: ops, parameters, ports and resource requests of every node.
+        let mut resources = Vec::with_capacity(defs.nodes.len());
         for n in &defs.nodes {
             resolved.push(self.lower_node(n, main_dir, reg));
+            let base = n.op.as_ref().and_then(|(o, _)| reg.op(o)).map(|o| o.resources()).unwrap_or_default();
+            resources.push(self.lower_resources(n, base));
         }
+        let executor = match &defs.executor {
+            None => None,
+            Some((s, l)) => match ExecutorKind::parse(s) {
+                Some(k) => Some(k),
+                None => {
+                    let near = nearest(s, ExecutorKind::NAMES);
+                    self.diag(
+                        DiagKind::BadParam,
+                        l.clone(),
+                        format!("`graph.executor` is \"{s}\": expected \"local\" or \"slurm\"{}", suggest(&near)),
+                    );
+                    None
+                }
+            },
+        };
 
         // Pass 2: wiring.
         let mut edges: Vec<(usize, usize)> = Vec::new();
@@ -668,6 +749,7 @@ impl Loader {
                 output_decls: outs,
                 inputs,
                 reads,
+                resources: resources[i],
                 loc: n.loc.clone(),
             }));
         }
@@ -697,7 +779,58 @@ impl Loader {
             exports,
             expects,
             hash,
+            executor,
         })
+    }
+
+    /// The op's resource request with the node's `resources` table applied.
+    fn lower_resources(&mut self, n: &RawNode, base: Resources) -> Resources {
+        let mut r = base;
+        for (k, (v, kl, vl)) in &n.resources {
+            let what = format!("`resources.{k}` of node `{}`", n.id);
+            match k.as_str() {
+                "cpus" => match v {
+                    toml::Value::Integer(c) if (1..=4096).contains(c) => r.cpus = *c as u32,
+                    _ => self.diag(DiagKind::BadParam, vl.clone(), format!("{what}: expected an integer in [1, 4096]")),
+                },
+                "memory" => {
+                    let parsed = match v {
+                        toml::Value::Integer(mb) if *mb > 0 => Ok(*mb as u64),
+                        toml::Value::String(s) => Resources::parse_memory(s),
+                        _ => Err("expected MiB as an integer, or a string such as \"8G\" or \"500M\"".to_string()),
+                    };
+                    match parsed {
+                        Ok(mb) => r.memory_mb = mb,
+                        Err(e) => self.diag(DiagKind::BadParam, vl.clone(), format!("{what}: {e}")),
+                    }
+                }
+                "time" => {
+                    let parsed = match v {
+                        toml::Value::Integer(m) if *m > 0 => Ok(*m as u64),
+                        toml::Value::String(s) => Resources::parse_time(s),
+                        _ => Err("expected minutes as an integer, or a string such as \"2:00:00\"".to_string()),
+                    };
+                    match parsed {
+                        Ok(m) => r.time_min = m,
+                        Err(e) => self.diag(DiagKind::BadParam, vl.clone(), format!("{what}: {e}")),
+                    }
+                }
+                other => {
+                    let near = nearest(other, ["cpus", "memory", "time"]);
+                    self.diag(
+                        DiagKind::UnknownKey,
+                        kl.clone(),
+                        format!(
+                            "unknown key `resources.{other}` of node `{}`{}{}",
+                            n.id,
+                            suggest(&near),
+                            if near.is_empty() { "; resources are cpus, memory and time" } else { "" }
+                        ),
+                    );
+                }
+            }
+        }
+        r
     }
 
     fn resolve_ref(

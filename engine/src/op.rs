@@ -475,6 +475,109 @@ impl RunCtx<'_> {
     }
 }
 
+/// What one run of an op asks a cluster scheduler for: with the Slurm executor, each
+/// task of a job array computes one partition of one node (or one whole node) with
+/// these. The local executor ignores them (it shares `--threads` among running nodes).
+/// Ops declare their own defaults ([`Op::resources`]); a graph file overrides them per
+/// node (`resources = { cpus = 4, memory = "8G", time = "2:00:00" }`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Resources {
+    /// CPUs, which are also the threads the op runs with in its task.
+    pub cpus: u32,
+    /// Memory in MiB (Slurm's `--mem`).
+    pub memory_mb: u64,
+    /// Wall-time limit in minutes (Slurm's `--time`).
+    pub time_min: u64,
+}
+
+impl Resources {
+    /// The engine's default request: 1 CPU, 2 GiB, 1 hour.
+    pub const DEFAULT: Resources = Resources { cpus: 1, memory_mb: 2048, time_min: 60 };
+
+    /// Parses a memory size as Slurm writes it: an integer with an optional unit
+    /// `K`, `M` (the default), `G` or `T` (binary multiples), e.g. `"512M"`, `"8G"`.
+    /// Returns MiB, rounded up.
+    pub fn parse_memory(s: &str) -> Result<u64, String> {
+        let t = s.trim();
+        let (num, unit) = match t.find(|c: char| !c.is_ascii_digit()) {
+            Some(i) => t.split_at(i),
+            None => (t, "M"),
+        };
+        let bad = || format!("memory `{s}`: expected an integer with an optional unit K, M, G or T (\"8G\", \"500M\")");
+        let n: u64 = num.parse().map_err(|_| bad())?;
+        let mb = match unit.to_ascii_uppercase().as_str() {
+            "K" => n.div_ceil(1024),
+            "M" => n,
+            "G" => n.checked_mul(1024).ok_or_else(bad)?,
+            "T" => n.checked_mul(1024 * 1024).ok_or_else(bad)?,
+            _ => return Err(bad()),
+        };
+        if mb == 0 {
+            return Err(format!("memory `{s}`: must be more than 0"));
+        }
+        Ok(mb)
+    }
+
+    /// Parses a time limit in one of Slurm's forms: `minutes`, `minutes:seconds`,
+    /// `hours:minutes:seconds`, `days-hours`, `days-hours:minutes` or
+    /// `days-hours:minutes:seconds`. Returns minutes, rounded up.
+    pub fn parse_time(s: &str) -> Result<u64, String> {
+        let bad = || {
+            format!(
+                "time `{s}`: expected minutes, MM:SS, HH:MM:SS, D-HH, D-HH:MM or D-HH:MM:SS (Slurm's forms), \
+                 e.g. \"90\" or \"2:00:00\""
+            )
+        };
+        let num = |x: &str| -> Result<u64, String> {
+            if x.is_empty() || !x.chars().all(|c| c.is_ascii_digit()) {
+                return Err(bad());
+            }
+            x.parse().map_err(|_| bad())
+        };
+        let t = s.trim();
+        let (days, rest) = match t.split_once('-') {
+            Some((d, r)) => (Some(num(d)?), r),
+            None => (None, t),
+        };
+        let parts: Vec<u64> = rest.split(':').map(num).collect::<Result<_, _>>()?;
+        let secs = match (days, parts.as_slice()) {
+            (None, [m]) => m * 60,
+            (None, [m, s]) => m * 60 + s,
+            (None, [h, m, s]) => h * 3600 + m * 60 + s,
+            (Some(d), [h]) => d * 86400 + h * 3600,
+            (Some(d), [h, m]) => d * 86400 + h * 3600 + m * 60,
+            (Some(d), [h, m, s]) => d * 86400 + h * 3600 + m * 60 + s,
+            _ => return Err(bad()),
+        };
+        if secs == 0 {
+            return Err(format!("time `{s}`: must be more than 0"));
+        }
+        Ok(secs.div_ceil(60))
+    }
+}
+
+impl Default for Resources {
+    fn default() -> Self {
+        Resources::DEFAULT
+    }
+}
+
+impl fmt::Display for Resources {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let mem = if self.memory_mb.is_multiple_of(1024) {
+            format!("{} GiB", self.memory_mb / 1024)
+        } else {
+            format!("{} MiB", self.memory_mb)
+        };
+        let time = if self.time_min.is_multiple_of(60) {
+            format!("{} h", self.time_min / 60)
+        } else {
+            format!("{} min", self.time_min)
+        };
+        write!(f, "{} CPU{}, {mem}, {time}", self.cpus, if self.cpus == 1 { "" } else { "s" })
+    }
+}
+
 /// A stage: declares its interface once and computes outputs from inputs.
 ///
 /// Adding an op is one file implementing this trait plus one line in the registry.
@@ -533,6 +636,12 @@ pub trait Op: Send + Sync + 'static {
     fn finisher(&self) -> bool {
         false
     }
+    /// What one run (one partition, for per-subject ops) asks a cluster scheduler
+    /// for; see [`Resources`]. The default is [`Resources::DEFAULT`]; ops that need
+    /// more (or much less) say so here, and graph files may override it per node.
+    fn resources(&self) -> Resources {
+        Resources::DEFAULT
+    }
     /// Checks beyond the declared types (relations between parameters, say);
     /// each problem as (parameter name, message).
     fn check(&self, params: &Params) -> Vec<(String, String)> {
@@ -542,4 +651,44 @@ pub trait Op: Send + Sync + 'static {
     /// Computes the outputs. Must be a pure function of the parameters, the inputs
     /// and the content of the files named by input path parameters.
     fn run(&self, ctx: &RunCtx<'_>, inputs: &Inputs) -> Result<Outputs, OpError>;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Resources;
+
+    #[test]
+    fn memory_sizes_as_slurm_writes_them() {
+        let check =
+            |s: &str, want: Result<u64, ()>| assert_eq!(Resources::parse_memory(s).map_err(|_| ()), want, "{s}");
+        check("512", Ok(512));
+        check("512M", Ok(512));
+        check("8G", Ok(8192));
+        check("8g", Ok(8192));
+        check("1T", Ok(1024 * 1024));
+        check("1536K", Ok(2));
+        for bad in ["", "G", "8 GB", "-1G", "1.5G", "0", "0M", "99999999999999999999T"] {
+            check(bad, Err(()));
+        }
+    }
+
+    #[test]
+    fn time_limits_in_every_slurm_form() {
+        let check = |s: &str, want: Result<u64, ()>| assert_eq!(Resources::parse_time(s).map_err(|_| ()), want, "{s}");
+        check("90", Ok(90));
+        check("1:30", Ok(2));
+        check("2:00:00", Ok(120));
+        check("1-0", Ok(1440));
+        check("1-2:30", Ok(1590));
+        check("0-0:0:1", Ok(1));
+        for bad in ["", "abc", "1:2:3:4", "1-", "-5", "1-2-3", "0", "0:00:00", "1h"] {
+            check(bad, Err(()));
+        }
+    }
+
+    #[test]
+    fn requests_read_as_people_write_them() {
+        assert_eq!(Resources::DEFAULT.to_string(), "1 CPU, 2 GiB, 1 h");
+        assert_eq!(Resources { cpus: 4, memory_mb: 1500, time_min: 90 }.to_string(), "4 CPUs, 1500 MiB, 90 min");
+    }
 }

@@ -126,12 +126,8 @@ impl NodeRecord {
         }
     }
 
-    pub(crate) fn skipped(node: &Node) -> NodeRecord {
-        NodeRecord {
-            outcome: Outcome::Skipped,
-            error: Some("an input failed".into()),
-            ..NodeRecord::failed(node, String::new())
-        }
+    pub(crate) fn skipped(node: &Node, why: &str) -> NodeRecord {
+        NodeRecord { outcome: Outcome::Skipped, error: Some(why.into()), ..NodeRecord::failed(node, String::new()) }
     }
 
     /// Whether the per-subject keys differ from `keys` (files read changed, say).

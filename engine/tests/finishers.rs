@@ -241,6 +241,7 @@ fn run_in(dir: &std::path::Path, text: &str) -> RunReport {
         previous: None,
         progress: &Quiet,
         exports: true,
+        executor: Default::default(),
     };
     run(&g, &reg, &opts)
 }

@@ -110,6 +110,7 @@ fn run_graph(text: &str) -> (RunReport, tempfile::TempDir) {
         previous: None,
         progress: &Quiet,
         exports: true,
+        executor: Default::default(),
     };
     (run(&g, &reg, &opts), dir)
 }
@@ -156,7 +157,15 @@ fn a_full_disk_fails_the_run_cleanly_and_leaves_the_cache_consistent() {
         }
     });
     let cache = Cache::open(&dir.path().join("cache")).unwrap().with_write_hook(hook);
-    let opts = RunOptions { threads: 1, cache, runs_dir: None, previous: None, progress: &Quiet, exports: true };
+    let opts = RunOptions {
+        threads: 1,
+        cache,
+        runs_dir: None,
+        previous: None,
+        progress: &Quiet,
+        exports: true,
+        executor: Default::default(),
+    };
     let r = run(&g, &reg, &opts);
     assert_eq!(r.failures.len(), 1);
     assert!(r.failures[0].1.contains("No space left on device"), "{:?}", r.failures);
@@ -164,6 +173,14 @@ fn a_full_disk_fails_the_run_cleanly_and_leaves_the_cache_consistent() {
     assert!(cache.list().is_empty(), "no entry left behind");
     assert_eq!(std::fs::read_dir(dir.path().join("cache/tmp")).unwrap().count(), 0, "no temporary left behind");
     // A later run with room computes it.
-    let opts = RunOptions { threads: 1, cache, runs_dir: None, previous: None, progress: &Quiet, exports: true };
+    let opts = RunOptions {
+        threads: 1,
+        cache,
+        runs_dir: None,
+        previous: None,
+        progress: &Quiet,
+        exports: true,
+        executor: Default::default(),
+    };
     assert!(run(&g, &reg, &opts).ok());
 }

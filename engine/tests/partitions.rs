@@ -107,6 +107,7 @@ fn a_whole_port_reaches_every_partition_entire_and_adds_no_partition() {
         previous: None,
         progress: &Quiet,
         exports: true,
+        executor: Default::default(),
     };
     let r = run(&g, &reg, &opts);
     assert!(r.ok(), "{:?}", r.failures);

@@ -29,6 +29,7 @@ pub fn run_in(graph: &Path, overrides: &[&str], threads: usize, state: &Path) ->
         runs_dir: Some(runs),
         progress: &Quiet,
         exports: true,
+        executor: Default::default(),
     };
     faceflow_engine::run(&g, &reg, &opts)
 }
