@@ -5,7 +5,8 @@
 # daemons that are not running, and returns once `sbatch --array` works. Needs root.
 # Works on a freshly booted machine (no systemd needed; daemons run in the background).
 #
-# Environment: FACEFLOW_SLURM_CONF_FORCE=1 rewrites slurm.conf even when present.
+# It refuses to replace a slurm.conf it did not write (a real cluster's), unless
+# FACEFLOW_SLURM_CONF_FORCE=1.
 set -euo pipefail
 
 log() { echo "start-local-cluster: $*"; }
@@ -93,7 +94,11 @@ PartitionName=debug Nodes=${host} Default=YES MaxTime=INFINITE State=UP
 CONF
 )
 changed=0
-if [ ! -f "$conf" ] || [ "${FACEFLOW_SLURM_CONF_FORCE:-}" = 1 ] || [ "$(cat "$conf")" != "$want_conf" ]; then
+if [ -f "$conf" ] && ! head -n1 "$conf" | grep -q "start-local-cluster.sh" && [ "${FACEFLOW_SLURM_CONF_FORCE:-}" != 1 ]; then
+  # Never overwrite a real cluster's configuration.
+  die "$conf exists and was not written by this script; set FACEFLOW_SLURM_CONF_FORCE=1 to replace it"
+fi
+if [ ! -f "$conf" ] || [ "$(cat "$conf")" != "$want_conf" ]; then
   log "writing $conf (node $host, $cpus CPUs, ${mem} MB)"
   install -d /etc/slurm
   printf '%s\n' "$want_conf" > "$conf"
