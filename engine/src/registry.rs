@@ -5,6 +5,9 @@ use std::sync::Arc;
 
 use crate::op::{ExtraColumns, Op, PortKind, ANY_KIND};
 
+/// The keys of a `[nodes.ID]` table that are not parameters.
+pub const RESERVED: [&str; 3] = ["op", "in", "resources"];
+
 /// Ops and port kinds by name.
 #[derive(Clone, Default)]
 pub struct Registry {
@@ -25,9 +28,14 @@ impl Registry {
         r
     }
 
-    /// Registers an op. Panics on a duplicate name: that is a programming error.
+    /// Registers an op. Panics on a duplicate name, and on a parameter named like one
+    /// of a node's own keys (`op`, `in`, `resources`), which a graph file could not
+    /// set: both are programming errors.
     pub fn add(&mut self, op: Arc<dyn Op>) {
         let name = op.name();
+        for p in op.params() {
+            assert!(!RESERVED.contains(&p.name), "op `{name}` declares parameter `{}`, a node key", p.name);
+        }
         assert!(self.ops.insert(name, op).is_none(), "op `{name}` registered twice");
     }
 
