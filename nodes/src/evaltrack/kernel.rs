@@ -12,6 +12,7 @@
 use rayon::prelude::*;
 
 use crate::evaldepth::kernel::{barycentric, EvalError, MeshBvh};
+use crate::register::kernel::distance::KdTree;
 
 /// Where a tracked vertex sits on the truth surface at the first frame.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -137,8 +138,7 @@ pub fn restrict_to_observed(
     if scan.is_empty() {
         return Err(EvalError::Length("no decoded points in the first frame".into()));
     }
-    let tree = kiddo::ImmutableKdTree::<f64, 3>::new_from_slice(scan)
-        .map_err(|e| EvalError::BadMesh(format!("decoded points: {e:?}")))?;
+    let tree = KdTree::new(scan);
     let r2 = radius * radius;
     let drop: Vec<bool> = anchors
         .par_iter()
@@ -147,7 +147,7 @@ pub fn restrict_to_observed(
                 return false;
             }
             let q = a.point(truth, faces);
-            tree.query(&q).nearest_one::<kiddo::SquaredEuclidean<f64>>().execute().distance > r2
+            tree.nearest(&q).is_some_and(|(_, d2)| d2 > r2)
         })
         .collect();
     let mut n = 0;

@@ -262,7 +262,7 @@ impl Op for FitInitial {
          model, in the camera frame."
     }
     fn version(&self) -> u32 {
-        2
+        3
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![

@@ -66,7 +66,7 @@ impl Op for TrackCoarse {
          The parameters are the tracker's own, not the synthetic data's ICT shapes."
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn params(&self) -> Vec<ParamDecl> {
         let d = TrackConfig::default();

@@ -74,7 +74,7 @@ impl Op for TrackFine {
          sequence). A frame whose fit keeps too few inliers is flagged in `quality` and keeps its starting mesh."
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![

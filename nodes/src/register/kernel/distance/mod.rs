@@ -3,7 +3,7 @@
 //! A structured-light scan is a point cloud with noise, holes and stray
 //! points. We embed it implicitly, as in Huang, Paragios and Metaxas (MICCAI
 //! 2003), by a distance function; here the distance is evaluated on demand
-//! with a k-d tree (kiddo) instead of being stored on a volumetric grid:
+//! with a static k-d tree ([`kdtree`]) instead of being stored on a volumetric grid:
 //!
 //! One k-nearest-neighbour pass over the whole scan feeds the first two steps.
 //!
@@ -30,11 +30,12 @@
 //! the rim of the scan and across holes; and `at_boundary` when `p` is a rim
 //! point. Registration drops both kinds of matches.
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Vector3;
 use rayon::prelude::*;
 use std::fmt;
-use std::num::NonZeroUsize;
+
+pub mod kdtree;
+pub use kdtree::KdTree;
 
 /// Errors of the distance-function kernels.
 #[derive(Debug, Clone, PartialEq)]
@@ -45,8 +46,6 @@ pub enum DistanceError {
     NonFinite { index: usize },
     /// A parameter is out of range.
     BadParameter(String),
-    /// The k-d tree could not be built.
-    Tree(String),
 }
 
 impl fmt::Display for DistanceError {
@@ -59,7 +58,6 @@ impl fmt::Display for DistanceError {
                 write!(f, "scan point {index} has a NaN or infinite coordinate")
             }
             DistanceError::BadParameter(s) => write!(f, "invalid distance parameter: {s}"),
-            DistanceError::Tree(s) => write!(f, "could not build the k-d tree: {s}"),
         }
     }
 }
@@ -141,22 +139,37 @@ impl ScanMatch {
     }
 }
 
+/// The local plane of one kept point, in the kept tree's order.
+#[derive(Clone, Copy)]
+struct Plane {
+    /// The point.
+    p: [f64; 3],
+    /// Centroid of its neighbourhood.
+    c: [f64; 3],
+    /// Oriented unit normal.
+    n: [f64; 3],
+    /// Neighbourhood radius.
+    radius: f64,
+    /// Rim flag.
+    boundary: bool,
+}
+
 /// The scan's distance function: kept points, their planes and a k-d tree.
 pub struct ScanDistance {
-    tree: ImmutableKdTree<f64, 3>,
-    points: Vec<[f64; 3]>,
-    original: Vec<u32>,
-    centroids: Vec<[f64; 3]>,
-    normals: Vec<[f64; 3]>,
-    radius: Vec<f64>,
-    boundary: Vec<bool>,
+    /// Over the scan's points, outliers removed; ids are the caller's scan
+    /// indices.
+    tree: KdTree,
+    /// Per point, in the tree's order (a placeholder for outliers).
+    planes: Vec<Plane>,
+    /// Tree positions of the kept points in increasing scan index.
+    by_original: Vec<u32>,
     max_tangential_factor: f64,
 }
 
 impl std::fmt::Debug for ScanDistance {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("ScanDistance")
-            .field("kept_points", &self.points.len())
+            .field("kept_points", &self.num_kept())
             .field("boundary_points", &self.num_boundary())
             .finish()
     }
@@ -166,9 +179,8 @@ fn to_v(p: &[f64; 3]) -> Vector3<f64> {
     Vector3::new(p[0], p[1], p[2])
 }
 
-fn build_tree(points: &[[f64; 3]]) -> Result<ImmutableKdTree<f64, 3>, DistanceError> {
-    ImmutableKdTree::<f64, 3>::new_from_slice(points).map_err(|e| DistanceError::Tree(format!("{e:?}")))
-}
+/// Queries per parallel task in the k-nearest-neighbour pass.
+const KNN_CHUNK: usize = 1024;
 
 impl ScanDistance {
     /// Builds the distance function of a scan. Runs on the caller's rayon
@@ -204,33 +216,42 @@ impl ScanDistance {
         }
 
         // One k-nearest-neighbour pass over all points serves both the
-        // outlier statistic and the local planes.
-        let kmax = kn.max(ko);
-        let full_tree = build_tree(scan)?;
-        let kq = NonZeroUsize::new(kmax + 1).expect("kmax + 1 > 0");
-        let neigh: Vec<Vec<(u32, f64)>> = scan
-            .par_iter()
-            .map(|p| {
-                let mut v: Vec<(u32, f64)> = full_tree
-                    .query(p)
-                    .nearest_n::<SquaredEuclidean<f64>>(kq)
-                    .unsorted()
-                    .execute()
-                    .iter()
-                    .map(|r| (r.item, r.distance))
-                    .collect();
-                // Our own total order (distance, then index): deterministic
-                // whatever the tree's internal order.
-                v.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-                v
-            })
-            .collect();
-        // 1. Statistical outlier removal.
+        // outlier statistic and the local planes. Queries run in tree order
+        // (neighbouring queries visit the same leaves); each point's list is
+        // sorted by (squared distance, scan index), the point itself first.
+        let kq = kn.max(ko) + 1;
+        let mut tree = KdTree::new(scan);
+        let n = scan.len();
+        let mut neigh = vec![(0.0f64, 0u32); n * kq];
+        {
+            let tpts = tree.points();
+            let tids = tree.ids();
+            neigh.par_chunks_mut(KNN_CHUNK * kq).enumerate().for_each(|(ci, out)| {
+                let mut buf = vec![(0.0, 0usize); kq];
+                let mut hint: Vec<usize> = Vec::with_capacity(kq);
+                for (j, row) in out.chunks_mut(kq).enumerate() {
+                    // The previous point's neighbours (usually next to this
+                    // one in tree order) bound the search from the start.
+                    tree.nearest_k_hinted(&tpts[ci * KNN_CHUNK + j], &hint, &mut buf);
+                    hint.clear();
+                    hint.extend(buf.iter().map(|b| b.1));
+                    for (o, b) in row.iter_mut().zip(&buf) {
+                        *o = (b.0, tids[b.1]);
+                    }
+                }
+            });
+        }
+        // Tree position of every scan point.
+        let mut pos_of = vec![0u32; n];
+        for (pos, &id) in tree.ids().iter().enumerate() {
+            pos_of[id as usize] = pos as u32;
+        }
+        // 1. Statistical outlier removal (`keep` by tree position).
         let keep: Vec<bool> = if params.outlier_factor.is_finite() {
             let stat: Vec<f64> = neigh
-                .iter()
+                .chunks(kq)
                 .map(|nn| {
-                    let s: f64 = nn.iter().skip(1).take(ko).map(|r| r.1.sqrt()).sum();
+                    let s: f64 = nn.iter().skip(1).take(ko).map(|r| r.0.sqrt()).sum();
                     s / ko as f64
                 })
                 .collect();
@@ -239,111 +260,115 @@ impl ScanDistance {
             let thr = params.outlier_factor * sorted[sorted.len() / 2];
             stat.iter().map(|&v| v <= thr).collect()
         } else {
-            vec![true; scan.len()]
+            vec![true; n]
         };
-        let original: Vec<u32> = (0..scan.len() as u32).filter(|&i| keep[i as usize]).collect();
-        let points: Vec<[f64; 3]> = original.iter().map(|&i| scan[i as usize]).collect();
-        if points.len() < kn + 1 {
-            return Err(DistanceError::TooFewPoints { got: points.len(), need: kn + 1 });
+        let num_kept = keep.iter().filter(|&&k| k).count();
+        if num_kept < kn + 1 {
+            return Err(DistanceError::TooFewPoints { got: num_kept, need: kn + 1 });
         }
-        let tree = build_tree(&points)?;
+        // From here on the tree answers for the kept points only.
+        tree.remove((0..n).filter(|&p| !keep[p]));
+        let kept_id = |id: u32| keep[pos_of[id as usize] as usize];
 
         // 2. Local planes and 3. rim flags, from the kept neighbours (the
-        // point itself and its `normal_neighbours` nearest kept points).
-        let planes: Vec<([f64; 3], [f64; 3], f64, bool)> = original
-            .par_iter()
-            .map(|&oi| {
-                let p = &scan[oi as usize];
-                let nn = &neigh[oi as usize];
-                let mut idx: Vec<(u32, f64)> = nn.iter().filter(|r| keep[r.0 as usize]).take(kn + 1).copied().collect();
-                if idx.len() < 4 {
-                    // Too many neighbours were outliers: ask the kept tree.
-                    idx = tree
-                        .query(p)
-                        .nearest_n::<SquaredEuclidean<f64>>(NonZeroUsize::new(kn + 1).expect("kn + 1 > 0"))
-                        .execute()
-                        .iter()
-                        .map(|r| (original[r.item as usize], r.distance))
-                        .collect();
-                }
-                let pv = to_v(p);
-                let mut c = Vector3::zeros();
-                let mut rmax2: f64 = 0.0;
-                for r in idx.iter() {
-                    c += to_v(&scan[r.0 as usize]);
-                    rmax2 = rmax2.max(r.1);
-                }
-                c /= idx.len() as f64;
-                let mut cov = Matrix3::zeros();
-                for r in idx.iter() {
-                    let e = to_v(&scan[r.0 as usize]) - c;
-                    cov += e * e.transpose();
-                }
-                let n = smallest_eigenvector(&cov);
-                let n = if n[2] > 0.0 { -n } else { n };
-                let radius = rmax2.sqrt().max(f64::MIN_POSITIVE);
-                let off = c - pv;
-                let tang = off - n * n.dot(&off);
-                let boundary = tang.norm() > params.boundary_ratio * radius;
-                ([c[0], c[1], c[2]], [n[0], n[1], n[2]], radius, boundary)
-            })
+        // point itself and its `normal_neighbours` nearest kept points), by
+        // tree position (removed points get a placeholder never returned).
+        let tree_ref = &tree;
+        let planes: Vec<Plane> = (0..n)
+            .into_par_iter()
+            .with_min_len(KNN_CHUNK)
+            .map_init(
+                || (Vec::with_capacity(kn + 1), vec![(0.0, 0usize); kn + 1]),
+                |(idx, buf), pos| {
+                    if !keep[pos] {
+                        return Plane {
+                            p: [f64::INFINITY; 3],
+                            c: [0.0; 3],
+                            n: [0.0, 0.0, -1.0],
+                            radius: 0.0,
+                            boundary: true,
+                        };
+                    }
+                    let oi = tree_ref.ids()[pos];
+                    let p = &scan[oi as usize];
+                    idx.clear();
+                    idx.extend(neigh[pos * kq..(pos + 1) * kq].iter().filter(|r| kept_id(r.1)).take(kn + 1));
+                    if idx.len() < 4 {
+                        // Too many neighbours were outliers: ask the kept tree.
+                        tree_ref.nearest_k(p, buf);
+                        idx.clear();
+                        idx.extend(buf.iter().filter(|b| b.1 != usize::MAX).map(|b| (b.0, tree_ref.ids()[b.1])));
+                    }
+                    let pv = to_v(p);
+                    let mut c = Vector3::zeros();
+                    let mut rmax2: f64 = 0.0;
+                    for r in idx.iter() {
+                        c += to_v(&scan[r.1 as usize]);
+                        rmax2 = rmax2.max(r.0);
+                    }
+                    c /= idx.len() as f64;
+                    let mut cov = [0.0f64; 6];
+                    for r in idx.iter() {
+                        let e = to_v(&scan[r.1 as usize]) - c;
+                        cov[0] += e[0] * e[0];
+                        cov[1] += e[0] * e[1];
+                        cov[2] += e[0] * e[2];
+                        cov[3] += e[1] * e[1];
+                        cov[4] += e[1] * e[2];
+                        cov[5] += e[2] * e[2];
+                    }
+                    let n = smallest_eigenvector(&cov);
+                    let n = if n[2] > 0.0 { -n } else { n };
+                    let radius = rmax2.sqrt().max(f64::MIN_POSITIVE);
+                    let off = c - pv;
+                    let tang = off - n * n.dot(&off);
+                    let boundary = tang.norm() > params.boundary_ratio * radius;
+                    Plane { p: *p, c: [c[0], c[1], c[2]], n: [n[0], n[1], n[2]], radius, boundary }
+                },
+            )
             .collect();
-        let mut centroids = Vec::with_capacity(points.len());
-        let mut normals = Vec::with_capacity(points.len());
-        let mut radius = Vec::with_capacity(points.len());
-        let mut boundary = Vec::with_capacity(points.len());
-        for (c, n, r, b) in planes {
-            centroids.push(c);
-            normals.push(n);
-            radius.push(r);
-            boundary.push(b);
-        }
-        Ok(Self {
-            tree,
-            points,
-            original,
-            centroids,
-            normals,
-            radius,
-            boundary,
-            max_tangential_factor: params.max_tangential_factor,
-        })
+        let mut by_original: Vec<u32> = (0..n as u32).filter(|&p| keep[p as usize]).collect();
+        by_original.sort_unstable_by_key(|&pos| tree.ids()[pos as usize]);
+        Ok(Self { tree, planes, by_original, max_tangential_factor: params.max_tangential_factor })
     }
 
     /// Number of points kept after outlier removal.
     pub fn num_kept(&self) -> usize {
-        self.points.len()
+        self.by_original.len()
     }
 
     /// Number of kept points flagged as rim points.
     pub fn num_boundary(&self) -> usize {
-        self.boundary.iter().filter(|b| **b).count()
+        self.by_original.iter().filter(|&&pos| self.planes[pos as usize].boundary).count()
     }
 
-    /// Kept points, their oriented normals and rim flags, in kept order, with
-    /// the caller's indices.
+    /// Kept points, their oriented normals and rim flags, in increasing order
+    /// of the caller's indices.
     pub fn kept(&self) -> impl Iterator<Item = (u32, [f64; 3], [f64; 3], bool)> + '_ {
-        (0..self.points.len()).map(|i| (self.original[i], self.points[i], self.normals[i], self.boundary[i]))
+        self.by_original.iter().map(|&pos| {
+            let pl = &self.planes[pos as usize];
+            (self.tree.ids()[pos as usize], pl.p, pl.n, pl.boundary)
+        })
     }
 
     /// Evaluates the distance function at `q`.
     pub fn query(&self, q: &Vector3<f64>) -> ScanMatch {
         let qa = [q[0], q[1], q[2]];
-        let nn = self.tree.query(&qa).nearest_one::<SquaredEuclidean<f64>>().execute();
-        let i = nn.item as usize;
-        let n = to_v(&self.normals[i]);
-        let c = to_v(&self.centroids[i]);
-        let p = to_v(&self.points[i]);
+        let (i, d2) = self.tree.nearest(&qa).expect("a distance function keeps points");
+        let pl = &self.planes[i];
+        let n = to_v(&pl.n);
+        let c = to_v(&pl.c);
+        let p = to_v(&pl.p);
         let signed = n.dot(&(q - c));
         let dp = q - p;
         let tang = dp - n * n.dot(&dp);
         ScanMatch {
-            point: self.original[i],
+            point: self.tree.ids()[i],
             signed,
-            euclidean: nn.distance.max(0.0).sqrt(),
+            euclidean: d2.max(0.0).sqrt(),
             normal: n,
-            at_boundary: self.boundary[i],
-            off_surface: tang.norm() > self.max_tangential_factor * self.radius[i],
+            at_boundary: pl.boundary,
+            off_surface: tang.norm() > self.max_tangential_factor * pl.radius,
         }
     }
 
@@ -358,22 +383,88 @@ impl ScanDistance {
     }
 }
 
-/// Unit eigenvector of the smallest eigenvalue of a symmetric 3x3 matrix.
-fn smallest_eigenvector(m: &Matrix3<f64>) -> Vector3<f64> {
-    let eig = m.symmetric_eigen();
-    let mut k = 0;
-    for i in 1..3 {
-        if eig.eigenvalues[i] < eig.eigenvalues[k] {
-            k = i;
+/// Unit eigenvector of the smallest eigenvalue of a symmetric 3x3 matrix
+/// given by its upper triangle `[a00, a01, a02, a11, a12, a22]`.
+///
+/// Closed form: the eigenvalues of the matrix scaled by its largest entry
+/// from the trigonometric solution of the characteristic cubic, the smallest
+/// polished by two Newton steps on `det(A - l I)` (the trigonometric form
+/// loses half the digits when the two largest eigenvalues are close, as they
+/// are for a round surface patch), then the eigenvector as the longest cross
+/// product of two rows of `A - l I`. When the smallest eigenvalue is double
+/// (a degenerate, line-like neighbourhood) any unit vector orthogonal to the
+/// largest eigenvalue's eigenvector is an answer; when all three are equal,
+/// `(0, 0, -1)`.
+fn smallest_eigenvector(m: &[f64; 6]) -> Vector3<f64> {
+    let fallback = Vector3::new(0.0, 0.0, -1.0);
+    let scale = m.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+    if !(scale > 0.0 && scale.is_finite()) {
+        return fallback;
+    }
+    let [a00, a01, a02, a11, a12, a22] = m.map(|v| v / scale);
+    let q = (a00 + a11 + a22) / 3.0;
+    let (b00, b11, b22) = (a00 - q, a11 - q, a22 - q);
+    let off2 = a01 * a01 + a02 * a02 + a12 * a12;
+    let p2 = (b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * off2) / 6.0;
+    if p2 <= 1e-30 {
+        return fallback;
+    }
+    let p = p2.sqrt();
+    let det_b = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02);
+    let r = (det_b / (2.0 * p2 * p)).clamp(-1.0, 1.0);
+    let phi = r.acos() / 3.0;
+    let mut lam = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    let lmax = q + 2.0 * p * phi.cos();
+    // Newton on f(l) = det(A - l I) = -l^3 + t l^2 - s l + d.
+    let t = a00 + a11 + a22;
+    let s = a00 * a11 - a01 * a01 + a00 * a22 - a02 * a02 + a11 * a22 - a12 * a12;
+    let d = a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02);
+    for _ in 0..2 {
+        let f = ((-lam + t) * lam - s) * lam + d;
+        let df = (-3.0 * lam + 2.0 * t) * lam - s;
+        if df.abs() > 0.0 {
+            let step = f / df;
+            if step.is_finite() {
+                lam -= step;
+            }
         }
     }
-    let v: Vector3<f64> = eig.eigenvectors.column(k).into_owned();
-    let len = v.norm();
-    if len > 0.0 && len.is_finite() {
-        v / len
-    } else {
-        Vector3::new(0.0, 0.0, -1.0)
+    let eigvec = |l: f64| -> (Vector3<f64>, f64) {
+        let r0 = Vector3::new(a00 - l, a01, a02);
+        let r1 = Vector3::new(a01, a11 - l, a12);
+        let r2 = Vector3::new(a02, a12, a22 - l);
+        let cands = [r0.cross(&r1), r0.cross(&r2), r1.cross(&r2)];
+        let mut best = cands[0];
+        let mut bn = best.norm_squared();
+        for c in &cands[1..] {
+            let cn = c.norm_squared();
+            if cn > bn {
+                best = *c;
+                bn = cn;
+            }
+        }
+        (best, bn)
+    };
+    let (v, vn) = eigvec(lam);
+    // Rows of A - l I have entries up to ~1 (the matrix is scaled); a cross
+    // product this short means a rank-1 A - l I, i.e. a double eigenvalue.
+    if vn > 1e-24 && vn.is_finite() {
+        return v / vn.sqrt();
     }
+    let (u, un) = eigvec(lmax);
+    if !(un > 1e-24 && un.is_finite()) {
+        return fallback;
+    }
+    let u = u / un.sqrt();
+    // Any unit vector orthogonal to u: cross with the axis least aligned.
+    let ax = if u[0].abs() <= u[1].abs() && u[0].abs() <= u[2].abs() {
+        Vector3::x()
+    } else if u[1].abs() <= u[2].abs() {
+        Vector3::y()
+    } else {
+        Vector3::z()
+    };
+    u.cross(&ax).normalize()
 }
 
 /// Robust loss on a residual `r` (mm), used by the registration energy.
