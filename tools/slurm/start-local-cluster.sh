@@ -77,6 +77,8 @@ SchedulerType=sched/backfill
 # Start jobs at once (the default lets a batch job wait up to 3 s): the tests submit
 # short arrays one after another.
 SchedulerParameters=batch_sched_delay=0
+# Tasks run at the nice value of the process that submitted them (`nice faceflow run`).
+PropagatePrioProcess=1
 SelectType=select/cons_tres
 SelectTypeParameters=CR_Core_Memory
 DefMemPerCPU=1024
