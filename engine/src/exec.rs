@@ -976,50 +976,91 @@ fn compute_node(
     if node.op.sink() {
         return run_sink(node, registry, plan, inputs, cache, threads, progress, emit, &pool, t0, None);
     }
-    let mut manifests = Vec::with_capacity(todo);
-    let mut computed_ms = 0;
-    let mut computed_any = false;
-    for (ui, unit) in plan.units.iter().enumerate() {
+    // Units (one per subject, or the whole table) run on up to `threads` workers at
+    // once, all sharing the node's pool: a unit's own parallel loops steal idle
+    // threads from the others, so a node with several subjects keeps every thread busy
+    // even where one subject's work is partly sequential. At most `threads` units are
+    // in flight (each holds its inputs in memory). Results do not depend on this:
+    // every unit is computed from its own inputs, and ops are deterministic for any
+    // thread count. The first failure (in unit order) fails the node; units not yet
+    // started are not started, finished ones stay in the cache.
+    let workers = threads.min(todo).max(1);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let results: Vec<std::sync::Mutex<Option<Result<UnitDone, UnitError>>>> =
+        (0..todo).map(|_| std::sync::Mutex::new(None)).collect();
+    let work = || loop {
+        if stop.load(std::sync::atomic::Ordering::SeqCst) {
+            break;
+        }
+        let ui = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        if ui >= todo {
+            break;
+        }
+        let unit = &plan.units[ui];
         let who = unit_name(node, unit.subject.as_deref());
         let reason = || why(prev, node, plan, corrupt.iter().find(|(w, _)| w == &who).map(|(_, r)| r));
         let node_id = node.id.clone();
         let frac = move |f: f64| progress.progress(&node_id, (ui as f64 + f) / todo as f64);
-        match compute_unit(node, registry, unit, inputs, cache, threads, &frac, &pool) {
-            Ok(UnitDone::Cached(m)) => {
-                emit(Event {
-                    node: node.id.clone(),
-                    partition: unit.subject.clone(),
-                    outcome: Outcome::Cached,
-                    reason: None,
-                    wall_ms: 0,
-                });
-                manifests.push(m);
-            }
-            Ok(UnitDone::Computed(m, ms)) => {
-                computed_ms += ms;
-                computed_any = true;
-                emit(Event {
-                    node: node.id.clone(),
-                    partition: unit.subject.clone(),
-                    outcome: Outcome::Computed,
-                    reason: Some(reason()),
-                    wall_ms: ms,
-                });
-                manifests.push(m);
-            }
+        let r = compute_unit(node, registry, unit, inputs, cache, threads, &frac, &pool);
+        match &r {
+            Ok(UnitDone::Cached(_)) => emit(Event {
+                node: node.id.clone(),
+                partition: unit.subject.clone(),
+                outcome: Outcome::Cached,
+                reason: None,
+                wall_ms: 0,
+            }),
+            Ok(UnitDone::Computed(_, ms)) => emit(Event {
+                node: node.id.clone(),
+                partition: unit.subject.clone(),
+                outcome: Outcome::Computed,
+                reason: Some(reason()),
+                wall_ms: *ms,
+            }),
             Err(UnitError { message, op_ms }) => {
+                stop.store(true, std::sync::atomic::Ordering::SeqCst);
                 if let Some(ms) = op_ms {
                     emit(Event {
                         node: node.id.clone(),
                         partition: unit.subject.clone(),
                         outcome: Outcome::Failed,
                         reason: Some(message.clone()),
-                        wall_ms: ms,
+                        wall_ms: *ms,
                     });
                 }
-                return Err(message);
             }
         }
+        *results[ui].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
+    };
+    if workers == 1 {
+        work();
+    } else {
+        std::thread::scope(|sc| {
+            for _ in 0..workers {
+                sc.spawn(work);
+            }
+        });
+    }
+    let mut manifests = Vec::with_capacity(todo);
+    let mut computed_ms = 0;
+    let mut computed_any = false;
+    for slot in results {
+        match slot.into_inner().unwrap_or_else(|e| e.into_inner()) {
+            Some(Ok(UnitDone::Cached(m))) => manifests.push(m),
+            Some(Ok(UnitDone::Computed(m, ms))) => {
+                computed_ms += ms;
+                computed_any = true;
+                manifests.push(m);
+            }
+            Some(Err(UnitError { message, .. })) => return Err(message),
+            // Not started because an earlier-started unit failed; that failure is
+            // reported from its own slot (a later unit's failure is found above).
+            None => continue,
+        }
+    }
+    if manifests.len() < todo {
+        return Err(format!("node `{}`: not every unit finished", node.id));
     }
     let ports = port_states(node, plan, manifests.clone());
     let record = NodeRecord::finished(

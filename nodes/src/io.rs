@@ -7,7 +7,7 @@ use std::sync::Arc;
 use arrow_array::builder::{Float32Builder, Float64Builder, ListBuilder, StringBuilder, UInt32Builder};
 use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, Float64Type, UInt32Type};
-use arrow_array::{Array, ArrayRef, RecordBatch};
+use arrow_array::{Array, ArrayRef, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, Schema};
 use faceflow_engine::OpError;
 
@@ -155,33 +155,63 @@ pub type MeshSeq = BTreeMap<(String, u32), Vec<[f64; 3]>>;
 
 /// Reads a `mesh` table into frames; every frame must have vertices 0..n once.
 pub fn read_mesh(batch: &RecordBatch, port: &str) -> Result<MeshSeq, OpError> {
-    let subj = str_column(batch, port, "subject")?;
+    let subj = str_array(batch, port, "subject")?;
     let frame = u32_column(batch, port, "frame")?;
     let vert = u32_column(batch, port, "vertex")?;
     let x = f64_column(batch, port, "x")?;
     let y = f64_column(batch, port, "y")?;
     let z = f64_column(batch, port, "z")?;
+    // Rows come in runs of one (subject, frame); work run by run, so that a key is
+    // built and looked up once per run, not per row.
+    let runs = key_runs(subj, &frame);
     let mut out: MeshSeq = BTreeMap::new();
-    let mut counts: BTreeMap<(String, u32), usize> = BTreeMap::new();
-    for i in 0..subj.len() {
-        *counts.entry((subj[i].clone(), frame[i])).or_default() += 1;
+    let mut counts: BTreeMap<(&str, u32), usize> = BTreeMap::new();
+    for &(a, b) in &runs {
+        *counts.entry((subj.value(a), frame[a])).or_default() += b - a;
     }
-    for (k, n) in &counts {
-        out.insert(k.clone(), vec![[f64::NAN; 3]; *n]);
+    for ((s, f), n) in &counts {
+        out.insert((s.to_string(), *f), vec![[f64::NAN; 3]; *n]);
     }
-    for i in 0..subj.len() {
-        let key = (subj[i].clone(), frame[i]);
+    for &(a, b) in &runs {
+        let key = (subj.value(a).to_string(), frame[a]);
         let v = out.get_mut(&key).expect("counted");
-        let idx = vert[i] as usize;
-        if idx >= v.len() || !v[idx][0].is_nan() {
-            return Err(OpError::new(format!(
-                "input `{port}`: subject {} frame {} has vertex {} out of order or twice (vertices must be 0..n, once each)",
-                key.0, key.1, idx
-            )));
+        for i in a..b {
+            let idx = vert[i] as usize;
+            if idx >= v.len() || !v[idx][0].is_nan() {
+                return Err(OpError::new(format!(
+                    "input `{port}`: subject {} frame {} has vertex {} out of order or twice (vertices must be 0..n, once each)",
+                    key.0, key.1, idx
+                )));
+            }
+            v[idx] = [x[i], y[i], z[i]];
         }
-        v[idx] = [x[i], y[i], z[i]];
     }
     Ok(out)
+}
+
+/// A Utf8 column as the Arrow array itself (no copy).
+pub fn str_array<'a>(batch: &'a RecordBatch, port: &str, name: &str) -> Result<&'a StringArray, OpError> {
+    let c = column(batch, port, name)?;
+    c.as_string_opt::<i32>().ok_or_else(|| {
+        OpError::new(format!("column `{name}` of input `{port}` has type {}, expected Utf8", c.data_type()))
+    })
+}
+
+/// Maximal runs `[a, b)` of consecutive rows with the same (subject, frame).
+pub fn key_runs(subj: &StringArray, frame: &[u32]) -> Vec<(usize, usize)> {
+    let n = subj.len().min(frame.len());
+    let mut runs = Vec::new();
+    let mut a = 0;
+    while a < n {
+        let (s, f) = (subj.value(a), frame[a]);
+        let mut b = a + 1;
+        while b < n && frame[b] == f && subj.value(b) == s {
+            b += 1;
+        }
+        runs.push((a, b));
+        a = b;
+    }
+    runs
 }
 
 /// A list column of f64 vectors.

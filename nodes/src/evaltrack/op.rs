@@ -94,8 +94,17 @@ impl Op for EvalTracking {
         for ((s, f), v) in &tracked {
             subjects.entry(s.as_str()).or_default().push((*f, v));
         }
+        // Only each subject's first tracked frame of the points is used: take those rows
+        // before converting (a 150-frame capture holds ~12M points per subject).
         let scans = match inputs.opt("points") {
-            Some(p) => Some(read_scans(p, "points")?),
+            Some(p) => {
+                let firsts: std::collections::BTreeSet<u32> = subjects.values().map(|fr| fr[0].0).collect();
+                let frame = io::u32_column(p, "points", "frame")?;
+                let mask: arrow_array::BooleanArray = frame.iter().map(|f| Some(firsts.contains(f))).collect();
+                let part = arrow_select::filter::filter_record_batch(p, &mask)
+                    .map_err(|e| OpError::new(format!("input `points`: {e}")))?;
+                Some(read_scans(&part, "points")?)
+            }
             None => None,
         };
         let observed_mm = ctx.params.f64("observed_mm")?;

@@ -183,7 +183,7 @@ pub struct ScanFrame {
 
 /// Reads a `points` table into frames per subject (frames in increasing order).
 pub fn read_scans(batch: &RecordBatch, port: &str) -> Result<BTreeMap<String, Vec<ScanFrame>>, OpError> {
-    let subj = io::str_column(batch, port, "subject")?;
+    let subj = io::str_array(batch, port, "subject")?;
     let frame = io::u32_column(batch, port, "frame")?;
     let u = io::f64_column(batch, port, "u")?;
     let v = io::f64_column(batch, port, "v")?;
@@ -192,20 +192,28 @@ pub fn read_scans(batch: &RecordBatch, port: &str) -> Result<BTreeMap<String, Ve
     let z = io::f64_column(batch, port, "z")?;
     let image = io::u32_column(batch, port, "image").ok();
     let mut map: BTreeMap<String, BTreeMap<u32, ScanFrame>> = BTreeMap::new();
-    for i in 0..subj.len() {
-        let xyz = [x[i], y[i], z[i]];
-        if !xyz.iter().all(|c| c.is_finite()) || !u[i].is_finite() || !v[i].is_finite() {
-            return Err(OpError::new(format!(
-                "input `{port}`: row {i} (subject {}, frame {}) has a non-finite coordinate",
-                subj[i], frame[i]
-            )));
+    // Run by run of one (subject, frame): one lookup per run, not per point.
+    for (a, b) in io::key_runs(subj, &frame) {
+        let s = subj.value(a);
+        if !map.contains_key(s) {
+            map.insert(s.to_string(), BTreeMap::new());
         }
-        let f = map.entry(subj[i].clone()).or_default().entry(frame[i]).or_insert_with(|| ScanFrame {
-            frame: frame[i],
-            image: image.as_ref().map(|im| im[i]),
+        let f = map.get_mut(s).expect("inserted").entry(frame[a]).or_insert_with(|| ScanFrame {
+            frame: frame[a],
+            image: image.as_ref().map(|im| im[a]),
             points: Vec::new(),
         });
-        f.points.push(PixelPoint { u: u[i], v: v[i], xyz });
+        f.points.reserve(b - a);
+        for i in a..b {
+            let xyz = [x[i], y[i], z[i]];
+            if !xyz.iter().all(|c| c.is_finite()) || !u[i].is_finite() || !v[i].is_finite() {
+                return Err(OpError::new(format!(
+                    "input `{port}`: row {i} (subject {s}, frame {}) has a non-finite coordinate",
+                    frame[i]
+                )));
+            }
+            f.points.push(PixelPoint { u: u[i], v: v[i], xyz });
+        }
     }
     Ok(map.into_iter().map(|(s, fr)| (s, fr.into_values().collect())).collect())
 }
@@ -243,6 +251,7 @@ struct FitStats {
     mean_abs_distance: f64,
     constraint_residual_max: f64,
     scale: f64,
+    landmark_residual_max: f64,
 }
 
 /// See [`Op::doc`].
@@ -255,14 +264,14 @@ impl Op for FitInitial {
     fn doc(&self) -> &'static str {
         "Registers the generic model's fine level to each subject's first decoded frame (paper §3): the clicked \
          landmarks are lifted to 3-D on the decoded points (local affine fit around the click), a similarity with scale \
-         from them (Procrustes), rigid trimmed point-to-plane ICP, then the cubic B-spline FFD fit that minimises the \
+         from them (Procrustes; outlier landmarks dropped), rigid trimmed point-to-plane ICP, then the cubic B-spline FFD fit that minimises the \
          squared difference of the model's and the scan's distance functions over the surface and its clones in a narrow \
          band, with the FFD bending energy, a robust (Huber, trimmed) loss, coarse-to-fine lattices, and the landmarks \
          as hard constraints (exact at convergence). Output: each subject's base mesh in correspondence with the generic \
          model, in the camera frame."
     }
     fn version(&self) -> u32 {
-        3
+        4
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![
@@ -289,6 +298,13 @@ impl Op for FitInitial {
                 ParamTy::List(Box::new(ParamTy::Str)),
                 toml::Value::Array(Vec::new()),
                 "landmark names not to use (e.g. ones clicked badly)",
+            ),
+            ParamDecl::new(
+                "landmark_outlier_mm",
+                ParamTy::Float { min: Some(0.1), max: None },
+                15.0,
+                "a landmark farther than this from its target after the similarity alignment is dropped (worst first, \
+                 refitting each time, at least 4 kept) and listed in `stats`",
             ),
             ParamDecl::new(
                 "icp_iterations",
@@ -319,7 +335,7 @@ impl Op for FitInitial {
         vec![
             PortDecl::new("mesh", "mesh", "the fitted base mesh per subject (frame 0, camera frame, mm; column `image` when the points carry it)"),
             PortDecl::new("transform", "transform", "the rigid part: generic model frame -> camera frame after ICP"),
-            PortDecl::new("stats", "table", "per subject: landmarks used and skipped (with the reason), ICP and FFD iterations, inlier fraction, mean distance, largest constraint residual, scale"),
+            PortDecl::new("stats", "table", "per subject: landmarks used and skipped (with the reason), ICP and FFD iterations, inlier fraction, mean distance, largest constraint residual, scale, largest landmark distance after the alignment"),
         ]
     }
     fn partition(&self) -> Partition {
@@ -378,6 +394,7 @@ impl Op for FitInitial {
         ip.fit = ffd_params(ctx.params, ip.fit)?;
         ip.icp.max_iterations = ctx.params.usize("icp_iterations")?;
         ip.icp.trim_fraction = ctx.params.f64("icp_trim")?;
+        ip.landmark_outlier_mm = ctx.params.f64("landmark_outlier_mm")?;
 
         let mut meshes = Vec::new();
         let mut transforms = Vec::new();
@@ -428,10 +445,18 @@ impl Op for FitInitial {
             let r = fit_initial(verts, &faces, &scan, &constraints, &ip)
                 .map_err(|e| OpError::new(format!("subject {s}, frame {}: {e}", first.frame)))?;
             ctx.progress((meshes.len() + 1) as f64 / scans.len() as f64);
+            let cname: Vec<&str> =
+                names.iter().zip(&lifted).filter(|(_, l)| l.is_ok()).map(|((n, _), _)| n.as_str()).collect();
+            for &(i, d) in &r.rejected {
+                skipped.push(format!(
+                    "{} ({d:.1} mm from its target after the landmark alignment, over landmark_outlier_mm)",
+                    cname[i]
+                ));
+            }
             stats.push(FitStats {
                 subject: s.clone(),
                 frame: first.frame,
-                used: constraints.len() as u32,
+                used: (constraints.len() - r.rejected.len()) as u32,
                 skipped: skipped.join("; "),
                 icp_iterations: r.icp_iterations as u32,
                 ffd_iterations: r.fit.iterations as u32,
@@ -439,6 +464,7 @@ impl Op for FitInitial {
                 mean_abs_distance: r.fit.mean_abs_distance,
                 constraint_residual_max: r.fit.constraint_residual_max,
                 scale: r.rigid_transform.scale,
+                landmark_residual_max: r.landmark_residual_max,
             });
             meshes.push((s.clone(), first.frame, first.image, r.fit.vertices));
             transforms.push((s.clone(), r.rigid_transform));
@@ -459,6 +485,7 @@ impl Op for FitInitial {
             ("mean_abs_distance_mm", io::f64s(st.iter().map(|r| r.mean_abs_distance))),
             ("constraint_residual_max_mm", io::f64s(st.iter().map(|r| r.constraint_residual_max))),
             ("scale", io::f64s(st.iter().map(|r| r.scale))),
+            ("landmark_residual_max_mm", io::f64s(st.iter().map(|r| r.landmark_residual_max))),
         ]);
         Ok(Outputs::from([
             ("mesh".into(), mesh),

@@ -47,6 +47,9 @@ pub enum LiftFailure {
     /// The points around the click do not surround it and none is close (it lies
     /// outside the decoded area), so the fit would extrapolate too far.
     NotSurrounded,
+    /// The local fit's value leaves the window's own depth range: its points lie
+    /// (almost) on a line in the image, so the plane through them is undetermined.
+    IllConditioned,
 }
 
 impl std::fmt::Display for LiftFailure {
@@ -54,6 +57,9 @@ impl std::fmt::Display for LiftFailure {
         match self {
             LiftFailure::TooFewPoints(n) => write!(f, "only {n} decoded points near the click"),
             LiftFailure::NotSurrounded => write!(f, "the click lies at the edge of the decoded area"),
+            LiftFailure::IllConditioned => {
+                write!(f, "the decoded points near the click lie almost on a line, so the local fit is undetermined")
+            }
         }
     }
 }
@@ -183,11 +189,20 @@ pub fn lift_one(index: &PixelIndex<'_>, u: f64, v: f64, params: &LiftParams) -> 
     for k in 0..3 {
         out[k] = (inv * rhs[k])[0];
     }
-    if out.iter().all(|x| x.is_finite()) {
-        Ok(out)
-    } else {
-        Err(LiftFailure::NotSurrounded)
+    if !out.iter().all(|x| x.is_finite()) {
+        return Err(LiftFailure::NotSurrounded);
     }
+    // An affine fit over a window of a smooth surface stays near the window's own
+    // depth range (within the allowed depth step plus the range itself, which covers
+    // the short extrapolation to a click at the edge); a value beyond that is the fit
+    // extrapolating along a direction the points do not span.
+    let (lo, hi) =
+        kept.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &i| (a.min(pts[i].xyz[2]), b.max(pts[i].xyz[2])));
+    let margin = params.max_depth_step_mm + (hi - lo);
+    if out[2] < lo - margin || out[2] > hi + margin {
+        return Err(LiftFailure::IllConditioned);
+    }
+    Ok(out)
 }
 
 /// Lifts every click; the result is in the order of `clicks`.
@@ -257,6 +272,34 @@ mod tests {
         let x = res[3].as_ref().expect("lifted");
         let z = 700.0 / (1.0 - 0.2 * (99.0 - 256.0) / 1000.0);
         assert!((x[2] - z).abs() < 1e-3, "{} vs {z}", x[2]);
+    }
+
+    #[test]
+    fn points_on_a_line_do_not_give_a_wild_lift() {
+        // A sliver of decoded points along an almost straight image line (as at a lid
+        // margin or a silhouette) with 0.3 mm of depth noise: the affine fit across
+        // the line is undetermined and would put the click hundreds of mm away.
+        let (f, c) = (1000.0, 256.0);
+        let mut pts = Vec::new();
+        for k in 0..25 {
+            let u = 197.0 + 0.25 * k as f64;
+            let v = 200.0 + 0.002 * (k % 3) as f64;
+            let z = 700.0 + if k % 2 == 0 { 0.3 } else { -0.3 };
+            pts.push(PixelPoint { u, v, xyz: [(u - c) * z / f, (v - c) * z / f, z] });
+        }
+        let params = LiftParams { min_points: 6, ..LiftParams::default() };
+        let r = lift_landmarks(&pts, &[[200.0, 201.4]], &params)[0].clone();
+        assert_eq!(r, Err(LiftFailure::IllConditioned));
+        // The same click on a full patch of that surface lifts normally.
+        let mut full = Vec::new();
+        for j in 195..206 {
+            for i in 195..206 {
+                let (u, v) = (i as f64, j as f64);
+                full.push(PixelPoint { u, v, xyz: [(u - c) * 0.7, (v - c) * 0.7, 700.0] });
+            }
+        }
+        let r = lift_landmarks(&full, &[[200.0, 201.4]], &params)[0].clone().expect("lifted");
+        assert!((r[2] - 700.0).abs() < 1e-9 && (r[1] - (201.4 - c) * 0.7).abs() < 1e-9, "{r:?}");
     }
 
     #[test]

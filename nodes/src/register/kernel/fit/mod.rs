@@ -559,11 +559,23 @@ pub struct InitialFitParams {
     pub icp: IcpParams,
     /// The FFD fit.
     pub fit: FitParams,
+    /// A landmark whose distance from its target after the similarity alignment
+    /// exceeds this (mm) is an outlier (a bad click, or a lift onto a wrong depth):
+    /// the worst one is dropped and the alignment refitted, until none exceeds it or
+    /// 4 remain. Dropped landmarks are not FFD constraints either. Default 15 mm:
+    /// well above the spread a generic model and a subject's face differ by at the
+    /// feature points (about 2-6 mm), well below a wrong fringe order (tens of mm).
+    pub landmark_outlier_mm: f64,
 }
 
 impl Default for InitialFitParams {
     fn default() -> Self {
-        Self { scale: ScaleMode::Estimate, icp: IcpParams::default(), fit: FitParams::default() }
+        Self {
+            scale: ScaleMode::Estimate,
+            icp: IcpParams::default(),
+            fit: FitParams::default(),
+            landmark_outlier_mm: 15.0,
+        }
     }
 }
 
@@ -578,11 +590,19 @@ pub struct InitialFitResult {
     pub icp_iterations: usize,
     /// The FFD fit of the rigidly aligned model.
     pub fit: FitResult,
+    /// Landmarks dropped as outliers of the alignment: (index into `constraints`,
+    /// its distance from its target after the final alignment, mm), in the order
+    /// they were dropped.
+    pub rejected: Vec<(usize, f64)>,
+    /// Largest distance of a kept landmark from its target after the alignment (mm).
+    pub landmark_residual_max: f64,
 }
 
 /// The initial fit of §3: similarity from the landmark pairs (at least 3),
-/// rigid trimmed point-to-plane ICP, then the constrained FFD fit. The
-/// landmark pairs are also the FFD's hard constraints.
+/// outliers of that alignment dropped one by one (see
+/// [`InitialFitParams::landmark_outlier_mm`]), rigid trimmed point-to-plane
+/// ICP, then the constrained FFD fit. The kept landmark pairs are also the
+/// FFD's hard constraints.
 pub fn fit_initial(
     model_vertices: &[[f64; 3]],
     model_faces: &[[u32; 3]],
@@ -595,21 +615,46 @@ pub fn fit_initial(
             return Err(RegisterError::BadConstraint { index: i, reason: format!("vertex {v} does not exist") });
         }
     }
-    let src: Vec<[f64; 3]> = constraints.iter().map(|(v, _)| model_vertices[*v]).collect();
-    let dst: Vec<[f64; 3]> = constraints.iter().map(|(_, t)| *t).collect();
+    if params.landmark_outlier_mm.is_nan() || params.landmark_outlier_mm <= 0.0 {
+        return Err(RegisterError::BadParameter("landmark_outlier_mm must be positive".into()));
+    }
     let rigid_err =
         |e: RigidError| RegisterError::BadConstraint { index: 0, reason: format!("landmark alignment: {e}") };
-    let landmark = procrustes(&src, &dst, params.scale).map_err(rigid_err)?;
+    // Similarity from the landmarks, dropping the worst outlier until none is left.
+    let mut keep: Vec<usize> = (0..constraints.len()).collect();
+    let mut rejected = Vec::new();
+    let (landmark, residual_max) = loop {
+        let src: Vec<[f64; 3]> = keep.iter().map(|&i| model_vertices[constraints[i].0]).collect();
+        let dst: Vec<[f64; 3]> = keep.iter().map(|&i| constraints[i].1).collect();
+        let t = procrustes(&src, &dst, params.scale).map_err(rigid_err)?;
+        let res: Vec<f64> = t.apply_all(&src).iter().zip(&dst).map(|(a, b)| (v3(a) - v3(b)).norm()).collect();
+        // The worst (the lowest index among equals, so the choice is deterministic).
+        let (w, r) = res.iter().enumerate().fold((0, f64::NEG_INFINITY), |m, (k, &r)| if r > m.1 { (k, r) } else { m });
+        if r <= params.landmark_outlier_mm || keep.len() <= 4 {
+            break (t, r.max(0.0));
+        }
+        rejected.push(keep.remove(w));
+    };
+    let kept: Vec<(usize, [f64; 3])> = keep.iter().map(|&i| constraints[i]).collect();
+    let rejected: Vec<(usize, f64)> = rejected
+        .into_iter()
+        .map(|i| {
+            let p = landmark.apply_all(&[model_vertices[constraints[i].0]])[0];
+            (i, (v3(&p) - v3(&constraints[i].1)).norm())
+        })
+        .collect();
     let scan = ScanDistance::build(scan_points, &params.fit.distance)?;
     let icp_res = icp(model_vertices, &scan, &landmark, &params.icp)
         .map_err(|e| RegisterError::BadParameter(format!("ICP: {e}")))?;
     let aligned = icp_res.transform.apply_all(model_vertices);
-    let fitted = fit_with_scan(&aligned, model_faces, &scan, constraints, &params.fit)?;
+    let fitted = fit_with_scan(&aligned, model_faces, &scan, &kept, &params.fit)?;
     Ok(InitialFitResult {
         landmark_transform: landmark,
         rigid_transform: icp_res.transform,
         icp_iterations: icp_res.iterations,
         fit: fitted,
+        rejected,
+        landmark_residual_max: residual_max,
     })
 }
 

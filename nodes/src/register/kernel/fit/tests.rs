@@ -261,6 +261,39 @@ fn initial_fit_from_a_displaced_similar_model() {
 }
 
 #[test]
+fn a_wild_landmark_is_dropped_from_the_alignment_and_the_constraints() {
+    // One landmark lifted 250 mm off (a wrong depth at a silhouette): the
+    // alignment drops it, the others still bring the model back, and the fit
+    // does not pin a vertex to the wild target.
+    let (model, scan, mut cons) = problem();
+    let off = Similarity {
+        rotation: nalgebra::Rotation3::from_euler_angles(0.05, -0.04, 0.08).into_inner(),
+        scale: 0.95,
+        translation: Vector3::new(8.0, -5.0, 20.0),
+    };
+    let moved = off.apply_all(&model.vertices);
+    let bad = 2;
+    cons[bad].1[2] += 250.0;
+    let params = InitialFitParams { fit: fast_params(), ..Default::default() };
+    let r = fit_initial(&moved, &model.faces, &scan, &cons, &params).unwrap();
+    assert_eq!(r.rejected.len(), 1, "{:?}", r.rejected);
+    assert_eq!(r.rejected[0].0, bad);
+    assert!(r.rejected[0].1 > 200.0);
+    assert!(r.landmark_residual_max < params.landmark_outlier_mm);
+    let (mean, _) = truth_error(&r.fit.vertices);
+    assert!(mean < 0.05, "mean surface error {mean} mm");
+    assert!((r.landmark_transform.scale * 0.95 - 1.0).abs() < 0.03);
+    let v = cons[bad].0;
+    assert!((v3(&r.fit.vertices[v]) - v3(&cons[bad].1)).norm() > 100.0);
+    // Without the outlier test the same landmark is a hard constraint: the fit
+    // pulls that vertex 250 mm out of the surface.
+    let lax = InitialFitParams { landmark_outlier_mm: 1e9, ..params };
+    let l = fit_initial(&moved, &model.faces, &scan, &cons, &lax).unwrap();
+    assert!(l.rejected.is_empty());
+    assert!((v3(&l.fit.vertices[v]) - v3(&cons[bad].1)).norm() < 0.01);
+}
+
+#[test]
 fn fits_without_constraints() {
     let (model, scan, _) = problem();
     let params = FitParams { levels: 1, ..fast_params() };
