@@ -23,6 +23,7 @@ pub use surface::{Hit, MeshSurface, Plane, Sphere, Surface};
 
 use crate::rig::Rig;
 use rayon::prelude::*;
+use std::sync::Mutex;
 use surface::{dot, normalize, sub};
 
 /// Errors of the renderer. Messages name the offending input.
@@ -84,10 +85,23 @@ impl MeshScene<'_> {
 
     /// Hit record on face `fi` at barycentric (b1, b2) and ray parameter t.
     pub(crate) fn hit_at(&self, t: f64, fi: usize, b1: f64, b2: f64) -> Hit {
+        self.hit_with_normal(t, fi, b1, b2, self.face_normal(fi))
+    }
+
+    /// Unit normal of face `fi` (right-handed in the vertex order).
+    #[inline]
+    fn face_normal(&self, fi: usize) -> [f64; 3] {
+        let f = self.faces[fi];
+        let v = self.vertices;
+        let (a, b, c) = (v[f[0] as usize], v[f[1] as usize], v[f[2] as usize]);
+        normalize(surface::cross(sub(b, a), sub(c, a)))
+    }
+
+    /// As [`MeshScene::hit_at`] with the face normal `n` given (precomputed per face).
+    #[inline]
+    fn hit_with_normal(&self, t: f64, fi: usize, b1: f64, b2: f64, n: [f64; 3]) -> Hit {
         let f = self.faces[fi];
         let (i0, i1, i2) = (f[0] as usize, f[1] as usize, f[2] as usize);
-        let v = self.vertices;
-        let n = normalize(surface::cross(sub(v[i1], v[i0]), sub(v[i2], v[i0])));
         let b0 = 1.0 - b1 - b2;
         let al = self.albedo;
         let albedo = b0 * al[i0] as f64 + b1 * al[i1] as f64 + b2 * al[i2] as f64;
@@ -243,6 +257,36 @@ pub struct Renderer {
     rig: Rig,
     rays: Vec<[f64; 3]>,
     proj_center: [f64; 3],
+    /// Scratch buffers of `trace_mesh` (rasters, projected vertices, face normals),
+    /// reused from image to image; one per concurrent trace. They never influence the
+    /// output: every element read is written first in the same trace.
+    scratch: Mutex<Vec<TraceScratch>>,
+}
+
+/// Per-trace working memory of [`Renderer::trace_mesh_into`] (~12 MB for the default
+/// rig, mostly the projector raster).
+#[derive(Default)]
+struct TraceScratch {
+    cam: raster::Raster,
+    proj: raster::Raster,
+    cam_pts: Vec<Option<[f64; 3]>>,
+    proj_pts: Vec<Option<[f64; 3]>>,
+    normals: Vec<[f64; 3]>,
+}
+
+/// `x.round() as isize` (half away from zero) for finite |x| < 2^52, without the libm
+/// call that `f64::round` is on the baseline x86-64 target. `x - trunc(x)` is exact.
+#[inline]
+fn round_isize(x: f64) -> isize {
+    let t = x as isize;
+    let f = x - t as f64;
+    if f >= 0.5 {
+        t + 1
+    } else if f <= -0.5 {
+        t - 1
+    } else {
+        t
+    }
 }
 
 /// Per-pixel data the tracers hand to the lighting step.
@@ -276,7 +320,7 @@ impl Renderer {
         let w = c.width as usize;
         let rays: Vec<[f64; 3]> =
             (0..w * c.height as usize).into_par_iter().map(|i| c.ray([(i % w) as f64, (i / w) as f64])).collect();
-        Ok(Renderer { rig: rig.clone(), rays, proj_center: p.center_in_camera() })
+        Ok(Renderer { rig: rig.clone(), rays, proj_center: p.center_in_camera(), scratch: Mutex::new(Vec::new()) })
     }
 
     /// The rig this renderer was built for.
@@ -297,7 +341,8 @@ impl Renderer {
         let cp = self.proj_center;
         self.fill(
             &mut gb,
-            |i| {
+            true,
+            |i, _, _| {
                 let d = self.rays[i];
                 let hit = surface.intersect([0.0; 3], d, 1e-9)?;
                 Some(PixelHit { point: [hit.t * d[0], hit.t * d[1], hit.t * d[2]], hit, face: 0 })
@@ -323,7 +368,7 @@ impl Renderer {
     pub fn trace_mesh(&self, scene: &MeshScene) -> Result<GeometryBuffer, RenderError> {
         let cam = &self.rig.camera;
         let mut gb = GeometryBuffer::empty(cam.width, cam.height);
-        self.trace_mesh_into(scene, &mut gb)?;
+        self.trace_mesh_impl(scene, &mut gb, true)?;
         Ok(gb)
     }
 
@@ -331,34 +376,41 @@ impl Renderer {
     /// content is overwritten; it is resized to the camera if needed). Rendering a
     /// sequence this way avoids ~15 MB of fresh memory per image.
     pub fn trace_mesh_into(&self, scene: &MeshScene, gb: &mut GeometryBuffer) -> Result<(), RenderError> {
+        self.trace_mesh_impl(scene, gb, false)
+    }
+
+    /// `fresh`: `gb` comes from `GeometryBuffer::empty` with the camera's size (all
+    /// background, all zero), so background pixels need not be written; the zero
+    /// pages of a fresh allocation then stay untouched (no page faults).
+    fn trace_mesh_impl(&self, scene: &MeshScene, gb: &mut GeometryBuffer, fresh: bool) -> Result<(), RenderError> {
         scene.validate()?;
         let cam = &self.rig.camera;
         let pr = &self.rig.projector;
+        let mut sc = self.scratch.lock().unwrap_or_else(|e| e.into_inner()).pop().unwrap_or_default();
         // Camera-side raster in distorted pixel coordinates.
-        let cam_pts: Vec<Option<[f64; 3]>> = scene
-            .vertices
-            .par_iter()
-            .map(|&v| {
-                if v[2] < 1.0 {
-                    return None;
-                }
-                cam.project(v).map(|uv| [uv[0], uv[1], 1.0 / v[2]])
-            })
-            .collect();
-        let cam_ids = raster::rasterize(cam.width, cam.height, &cam_pts, scene.faces);
+        sc.cam_pts.clear();
+        sc.cam_pts.par_extend(scene.vertices.par_iter().map(|&v| {
+            if v[2] < 1.0 {
+                return None;
+            }
+            cam.project(v).map(|uv| [uv[0], uv[1], 1.0 / v[2]])
+        }));
+        sc.cam.rasterize(cam.width, cam.height, &sc.cam_pts, scene.faces);
         // Projector-side raster (pinhole, exact 1/z interpolation).
-        let proj_pts: Vec<Option<[f64; 3]>> = scene
-            .vertices
-            .par_iter()
-            .map(|&v| {
-                let q = pr.to_projector_frame(v);
-                if q[2] < 1.0 {
-                    return None;
-                }
-                Some([pr.fx * q[0] / q[2] + pr.cx, pr.fy * q[1] / q[2] + pr.cy, 1.0 / q[2]])
-            })
-            .collect();
-        let proj_ids = raster::rasterize(pr.width, pr.height, &proj_pts, scene.faces);
+        sc.proj_pts.clear();
+        sc.proj_pts.par_extend(scene.vertices.par_iter().map(|&v| {
+            let q = pr.to_projector_frame(v);
+            if q[2] < 1.0 {
+                return None;
+            }
+            Some([pr.fx * q[0] / q[2] + pr.cx, pr.fy * q[1] / q[2] + pr.cy, 1.0 / q[2]])
+        }));
+        sc.proj.rasterize(pr.width, pr.height, &sc.proj_pts, scene.faces);
+        // Face normals once per face rather than once per pixel (the same expression as
+        // `MeshScene::hit_at`, so the same bits).
+        sc.normals.clear();
+        sc.normals.par_extend((0..scene.faces.len()).into_par_iter().map(|fi| scene.face_normal(fi)));
+        let (cam_ids, proj_ids, normals) = (&sc.cam.ids[..], &sc.proj.ids[..], &sc.normals[..]);
 
         let w = cam.width as usize;
         let (pw, ph) = (pr.width as usize, pr.height as usize);
@@ -372,15 +424,15 @@ impl Renderer {
         gb.resize(cam.width, cam.height);
         // Rows y-1..=y+1 of the camera raster: the leftmost and rightmost covered
         // columns, so background pixels far from the mesh are skipped at once.
-        let mut span = vec![(usize::MAX, 0usize); h];
-        for (y, sp) in span.iter_mut().enumerate() {
-            let row = &cam_ids[y * w..(y + 1) * w];
-            if let Some(a) = row.iter().position(|&id| id != raster::NONE) {
-                let b = row.iter().rposition(|&id| id != raster::NONE).unwrap_or(a);
-                *sp = (a, b);
-            }
-        }
+        let span: Vec<(usize, usize)> = cam_ids[..w * h]
+            .par_chunks(w)
+            .map(|row| match row.iter().position(|&id| id != raster::NONE) {
+                Some(a) => (a, row.iter().rposition(|&id| id != raster::NONE).unwrap_or(a)),
+                None => (usize::MAX, 0),
+            })
+            .collect();
         let near: Vec<(usize, usize)> = (0..h)
+            .into_par_iter()
             .map(|y| {
                 let lo = y.saturating_sub(1);
                 let hi = (y + 1).min(h - 1);
@@ -394,11 +446,11 @@ impl Renderer {
         };
         self.fill(
             gb,
-            |i| {
+            fresh,
+            |i, x, y| {
                 // The rasterised triangle first; if the pixel's exact ray misses it (a
                 // sub-pixel sliver at an edge) or there is none, the nearest exact hit
                 // among the triangles of the 3 x 3 neighbourhood.
-                let (x, y) = (i % w, i / w);
                 let (lo, hi) = near[y];
                 if lo == usize::MAX || x + 1 < lo || x > hi + 1 {
                     return None;
@@ -409,7 +461,7 @@ impl Renderer {
                     let (a, b, c) = tri(own);
                     if let Some((t, b1, b2)) = surface::ray_triangle([0.0; 3], d, a, b, c) {
                         if t > 1e-6 {
-                            return Some(self.mesh_hit(scene, d, t, own, b1, b2));
+                            return Some(mesh_hit(scene, normals, d, t, own, b1, b2));
                         }
                     }
                 }
@@ -437,14 +489,14 @@ impl Renderer {
                         }
                     }
                 }
-                best.map(|(t, id, b1, b2)| self.mesh_hit(scene, d, t, id, b1, b2))
+                best.map(|(t, id, b1, b2)| mesh_hit(scene, normals, d, t, id, b1, b2))
             },
             |point, uv, face| {
                 // If the projector pixel nearest to the point sees the point's own
                 // triangle, the point is lit. Otherwise the exact ray from the projector
                 // centre is tested against the other triangles the projector sees in the
                 // 3 x 3 neighbourhood: any hit before the point shadows it.
-                let (i0, j0) = (uv[0].round() as isize, uv[1].round() as isize);
+                let (i0, j0) = (round_isize(uv[0]), round_isize(uv[1]));
                 let inside = |xx: isize, yy: isize| xx >= 0 && yy >= 0 && xx < pw as isize && yy < ph as isize;
                 // The same holds for a triangle sharing a vertex with it: a neighbour
                 // on the surface cannot stand between the point and the projector
@@ -483,18 +535,17 @@ impl Renderer {
                 true
             },
         );
+        self.scratch.lock().unwrap_or_else(|e| e.into_inner()).push(sc);
         Ok(())
     }
 
-    fn mesh_hit(&self, scene: &MeshScene, d: [f64; 3], t: f64, face: u32, b1: f64, b2: f64) -> PixelHit {
-        PixelHit { point: [t * d[0], t * d[1], t * d[2]], hit: scene.hit_at(t, face as usize, b1, b2), face }
-    }
-
-    /// Fills a geometry buffer from a per-pixel hit function and a projector
-    /// visibility function, in parallel over rows.
-    fn fill<H, V>(&self, gb: &mut GeometryBuffer, hit_of: H, visible: V)
+    /// Fills a geometry buffer from a per-pixel hit function (of the pixel index and
+    /// its column and row) and a projector visibility function, in parallel over rows.
+    /// `fresh`: the buffer is all background and zero (`GeometryBuffer::empty`), so
+    /// pixels without a hit are left untouched.
+    fn fill<H, V>(&self, gb: &mut GeometryBuffer, fresh: bool, hit_of: H, visible: V)
     where
-        H: Fn(usize) -> Option<PixelHit> + Sync,
+        H: Fn(usize, usize, usize) -> Option<PixelHit> + Sync,
         V: Fn([f64; 3], [f64; 2], u32) -> bool + Sync,
     {
         let pr = &self.rig.projector;
@@ -510,13 +561,16 @@ impl Renderer {
             .for_each(|(row, ((((st, pt), puv), al), rgb))| {
                 for x in 0..w {
                     let i = row * w + x;
-                    // Every field of every pixel is written, so a buffer can be reused.
-                    st[x] = PixelState::Background;
-                    pt[x] = [0.0; 3];
-                    puv[x] = [0.0; 2];
-                    al[x] = 0.0;
-                    rgb[x] = [0.0; 3];
-                    let Some(ph) = hit_of(i) else { continue };
+                    // Every field of every pixel is written (a fresh buffer already
+                    // holds these values), so a buffer can be reused.
+                    if !fresh {
+                        st[x] = PixelState::Background;
+                        pt[x] = [0.0; 3];
+                        puv[x] = [0.0; 2];
+                        al[x] = 0.0;
+                        rgb[x] = [0.0; 3];
+                    }
+                    let Some(ph) = hit_of(i, x, row) else { continue };
                     let p = ph.point;
                     if !p.iter().all(|c| c.is_finite()) {
                         continue;
@@ -695,6 +749,13 @@ impl Renderer {
         let (set, step) = self.rig.pattern_of_image(image_index);
         self.shade(&gb, set, step, model, image_index as u64)
     }
+}
+
+/// Hit record of face `face` of the mesh, its normal taken from `normals`.
+#[inline]
+fn mesh_hit(scene: &MeshScene, normals: &[[f64; 3]], d: [f64; 3], t: f64, face: u32, b1: f64, b2: f64) -> PixelHit {
+    let hit = scene.hit_with_normal(t, face as usize, b1, b2, normals[face as usize]);
+    PixelHit { point: [t * d[0], t * d[1], t * d[2]], hit, face }
 }
 
 /// Noise-free intensity of pixel i as a fraction of full scale.

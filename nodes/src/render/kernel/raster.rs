@@ -8,7 +8,10 @@ use rayon::prelude::*;
 /// Id of "no triangle".
 pub(crate) const NONE: u32 = u32::MAX;
 
-const BAND: usize = 8;
+/// Rows per band. Any value gives the same ids (a triangle's rows are computed the
+/// same in every band); 16 sets up fewer triangles twice than 8 on meshes of the
+/// default rig's scale, with depth bands of 64 KB (camera) and 128 KB (projector).
+const BAND: usize = 16;
 
 /// Floor of a finite f64 without a libm call (the baseline x86-64 target has no
 /// rounding instruction).
@@ -33,46 +36,89 @@ fn ceil_i(x: f64) -> i64 {
     }
 }
 
-/// Triangle id of the nearest triangle covering each pixel centre, row-major.
-/// Ties in depth go to the lower triangle id, so the result is deterministic.
-pub(crate) fn rasterize(width: u32, height: u32, pts: &[Option<[f64; 3]>], faces: &[[u32; 3]]) -> Vec<u32> {
-    let (w, h) = (width as usize, height as usize);
-    let nbands = h.div_ceil(BAND);
-    let mut bins: Vec<Vec<u32>> = vec![Vec::new(); nbands];
-    for (fi, f) in faces.iter().enumerate() {
-        let (Some(a), Some(b), Some(c)) = (pts[f[0] as usize], pts[f[1] as usize], pts[f[2] as usize]) else {
-            continue;
-        };
-        let vmin = a[1].min(b[1]).min(c[1]);
-        let vmax = a[1].max(b[1]).max(c[1]);
-        let umin = a[0].min(b[0]).min(c[0]);
-        let umax = a[0].max(b[0]).max(c[0]);
-        if vmax < 0.0 || umax < 0.0 || vmin > (h - 1) as f64 || umin > (w - 1) as f64 {
-            continue;
+/// Reusable buffers of one rasterisation: the triangle-id image (the result), its depth
+/// buffer and the per-band triangle bins. Kept between renders so that the megabytes of
+/// a projector-sized raster are not freshly mapped (page faults) on every image. Only
+/// the ids are cleared, band by band just before the band is rasterised (while it is in
+/// cache); the depth of a pixel counts only once a triangle has been written there.
+#[derive(Default)]
+pub(crate) struct Raster {
+    /// Triangle id of the nearest triangle covering each pixel centre, row-major
+    /// (`NONE` where none), after [`Raster::rasterize`].
+    pub(crate) ids: Vec<u32>,
+    depth: Vec<f64>,
+    bins: Vec<Vec<u32>>,
+    /// First and last band of each triangle, `NO_RANGE` when it covers no pixel row.
+    ranges: Vec<(u32, u32)>,
+}
+
+const NO_RANGE: (u32, u32) = (u32::MAX, 0);
+
+impl Raster {
+    /// Fills `self.ids` with the id of the nearest triangle covering each pixel centre.
+    /// Ties in depth go to the lower triangle id, so the result is deterministic (and
+    /// independent of what the buffers held before).
+    pub(crate) fn rasterize(&mut self, width: u32, height: u32, pts: &[Option<[f64; 3]>], faces: &[[u32; 3]]) {
+        let (w, h) = (width as usize, height as usize);
+        let nbands = h.div_ceil(BAND);
+        self.bins.resize_with(nbands, Vec::new);
+        let bins = &mut self.bins[..nbands];
+        for bin in bins.iter_mut() {
+            bin.clear();
         }
-        let j0 = ceil_i(vmin).max(0) as usize;
-        let j1 = (floor_i(vmax) as usize).min(h - 1);
-        if j0 > j1 {
-            continue;
+        // Band range of every triangle (in parallel), then the bins in triangle order.
+        self.ranges.clear();
+        self.ranges.par_extend(faces.par_iter().map(|f| {
+            let (Some(a), Some(b), Some(c)) = (pts[f[0] as usize], pts[f[1] as usize], pts[f[2] as usize]) else {
+                return NO_RANGE;
+            };
+            let vmin = a[1].min(b[1]).min(c[1]);
+            let vmax = a[1].max(b[1]).max(c[1]);
+            let umin = a[0].min(b[0]).min(c[0]);
+            let umax = a[0].max(b[0]).max(c[0]);
+            if vmax < 0.0 || umax < 0.0 || vmin > (h - 1) as f64 || umin > (w - 1) as f64 {
+                return NO_RANGE;
+            }
+            let j0 = ceil_i(vmin).max(0) as usize;
+            let j1 = (floor_i(vmax) as usize).min(h - 1);
+            if j0 > j1 {
+                return NO_RANGE;
+            }
+            ((j0 / BAND) as u32, (j1 / BAND) as u32)
+        }));
+        for (fi, &(b0, b1)) in self.ranges.iter().enumerate() {
+            if b0 == NO_RANGE.0 {
+                continue;
+            }
+            for bin in &mut bins[b0 as usize..=b1 as usize] {
+                bin.push(fi as u32);
+            }
         }
-        for bin in &mut bins[j0 / BAND..=j1 / BAND] {
-            bin.push(fi as u32);
-        }
+        // Contents are overwritten band by band below; resize only reallocates when the
+        // image grows.
+        self.ids.resize(w * h, NONE);
+        self.depth.resize(w * h, 0.0);
+        let bins = &self.bins[..nbands];
+        self.ids[..w * h]
+            .par_chunks_mut(BAND * w)
+            .zip(self.depth[..w * h].par_chunks_mut(BAND * w))
+            .zip(bins.par_iter())
+            .enumerate()
+            .for_each(|(band, ((out, depth), bin))| {
+                // The depth of a pixel without a triangle is never read (see
+                // raster_triangle), so only the ids are cleared.
+                out.fill(NONE);
+                let rows = out.len() / w;
+                let jb = band * BAND;
+                for &fi in bin {
+                    let f = faces[fi as usize];
+                    let a = pts[f[0] as usize].unwrap_or_default();
+                    let b = pts[f[1] as usize].unwrap_or_default();
+                    let c = pts[f[2] as usize].unwrap_or_default();
+                    raster_triangle(a, b, c, fi, jb, rows, w, depth, out);
+                }
+            });
     }
-    let mut ids = vec![NONE; w * h];
-    ids.par_chunks_mut(BAND * w).zip(bins.par_iter()).enumerate().for_each(|(band, (out, bin))| {
-        let rows = out.len() / w;
-        let jb = band * BAND;
-        let mut depth = vec![0.0f64; rows * w];
-        for &fi in bin {
-            let f = faces[fi as usize];
-            let a = pts[f[0] as usize].unwrap_or_default();
-            let b = pts[f[1] as usize].unwrap_or_default();
-            let c = pts[f[2] as usize].unwrap_or_default();
-            raster_triangle(a, b, c, fi, jb, rows, w, &mut depth, out);
-        }
-    });
-    ids
 }
 
 /// Scan-converts one triangle into rows jb..jb+rows: for each row the span of pixel
@@ -156,7 +202,9 @@ fn raster_triangle(
         for i in i0..=i1 {
             let iz = zu * i as f64 + base;
             let k = row + i;
-            if iz > depth[k] {
+            // A pixel without a triangle has depth 0 (its stale depth is ignored).
+            let d = if out[k] == NONE { 0.0 } else { depth[k] };
+            if iz > d {
                 depth[k] = iz;
                 out[k] = fi;
             }
