@@ -652,18 +652,35 @@ impl Renderer {
         // read variance (read_noise * fs)^2.
         let shot = if model.full_well > 0.0 { fs * fs / model.full_well } else { 0.0 };
         let read2 = (model.read_noise * fs).powi(2);
+        // Background pixels all have intensity `model.background`: one square root.
+        let sigma_bg = (model.background.max(0.0) * shot + read2).sqrt();
         out.resize(gb.state.len(), 0);
         out.par_chunks_mut(w).enumerate().for_each(|(row, o)| {
-            for (x, ov) in o.iter_mut().enumerate() {
-                let i = row * w + x;
-                let s = intensity(gb, i, fringe, step, model);
-                let mut counts = s * fs;
+            // The row's standard normal deviates in batches (`noise::gauss_into`, bit
+            // for bit `noise::gauss(key, i)`).
+            const BATCH: usize = 64;
+            let mut g = [0.0f64; BATCH];
+            for (c, oc) in o.chunks_mut(BATCH).enumerate() {
+                let i0 = row * w + c * BATCH;
                 if noisy {
-                    let sigma = (s.max(0.0) * shot + read2).sqrt();
-                    counts += sigma * noise::gauss(key, i as u64);
+                    noise::gauss_into(key, i0 as u64, &mut g[..oc.len()]);
                 }
-                // Round half up after clamping (counts >= 0 there).
-                *ov = (counts.clamp(0.0, fs) + 0.5).floor().min(fs) as u16;
+                for (k, ov) in oc.iter_mut().enumerate() {
+                    let i = i0 + k;
+                    let s = intensity(gb, i, fringe, step, model);
+                    let mut counts = s * fs;
+                    if noisy {
+                        let sigma = if gb.state[i] == PixelState::Background {
+                            sigma_bg
+                        } else {
+                            (s.max(0.0) * shot + read2).sqrt()
+                        };
+                        counts += sigma * g[k];
+                    }
+                    // Round half up after clamping: the value is >= 0.5, so truncation
+                    // is the floor (without the libm call `floor` is on baseline x86-64).
+                    *ov = ((counts.clamp(0.0, fs) + 0.5) as u16).min(fs as u16);
+                }
             }
         });
         Ok(())
