@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 
 use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Partition, PortDecl, RunCtx};
 
-use super::kernel::{evaluate_depth, EvalParams, Visibility};
+use super::kernel::{point_distances_within, summarize, EvalError, EvalParams, MeshBvh, Visibility};
 use crate::capture::op::rig_of;
 use crate::io;
 use crate::render::kernel::{MeshScene, Renderer};
@@ -77,6 +77,7 @@ impl Op for EvalDepth {
         let renderer = Renderer::new(&rig).map_err(|e| OpError::new(format!("calibration: {e}")))?;
         let params = EvalParams { outlier_mm: ctx.params.f64("outlier_mm")? };
         let mut rows = Vec::new();
+        let mut template: Option<(String, MeshBvh)> = None;
         for ((s, f), (img, idx)) in &groups {
             let mesh = truth.get(&(s.clone(), *img)).ok_or_else(|| {
                 OpError::new(format!("input `truth` has no mesh for subject {s} image {img} (frame {f} of the points)"))
@@ -94,8 +95,28 @@ impl Op for EvalDepth {
             let p3: Vec<[f64; 3]> = keep.iter().map(|&i| [x[i], y[i], z[i]]).collect();
             let px: Vec<[u16; 2]> = keep.iter().map(|&i| [u[i] as u16, v[i] as u16]).collect();
             let vis = Visibility { width: w, height: rig.camera.height as usize, mask: &mask };
-            let r = evaluate_depth(&p3, &px, mesh, &all_faces, Some(vis), &params)
-                .map_err(|e| OpError::new(format!("subject {s} frame {f}: {e}")))?;
+            // The truth surface point each pixel's ray hits bounds that pixel's point's
+            // distance; the hierarchy is built once per subject and refitted per frame.
+            let bounds: Vec<f64> = keep
+                .iter()
+                .zip(&p3)
+                .map(|(&i, p)| {
+                    let q = gb.point[v[i] as usize * w + u[i] as usize];
+                    let d = (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f64>().sqrt();
+                    d * (1.0 + 1e-9) + 1e-9
+                })
+                .collect();
+            let frame_err = |e: EvalError| OpError::new(format!("subject {s} frame {f}: {e}"));
+            let bvh = match &template {
+                Some((ts, t)) if ts == s => t.refit(mesh, &all_faces).map_err(frame_err)?,
+                _ => {
+                    let t = MeshBvh::new(mesh, &all_faces).map_err(frame_err)?;
+                    template = Some((s.clone(), t.clone()));
+                    t
+                }
+            };
+            let d = point_distances_within(&bvh, &p3, &bounds);
+            let r = summarize(&d, &px, Some(vis), &params).map_err(frame_err)?;
             rows.push((s.clone(), *f, r));
         }
         let col = |g: &dyn Fn(&super::kernel::DepthReport) -> f64| io::f64s(rows.iter().map(|r| g(&r.2)));

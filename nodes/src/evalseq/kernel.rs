@@ -213,11 +213,13 @@ pub fn evaluate(
         Correspondence::Anchor => Some(anchor(&moved[0], truth[0], faces, &ap)?),
         Correspondence::Vertex => None,
     };
+    // One hierarchy over the first truth frame, refitted per frame (same results).
+    let template = MeshBvh::new(truth[0], faces)?;
     let frames = moved
         .par_iter()
         .zip(truth.par_iter())
         .map(|(v, t)| -> Result<FrameError, EvalError> {
-            let bvh = MeshBvh::new(t, faces)?;
+            let bvh = template.refit(t, faces)?;
             let idx: Vec<usize> = match &anchors {
                 Some(a) => (0..n).filter(|&i| a[i].evaluated).collect(),
                 None => (0..n).collect(),
@@ -229,8 +231,10 @@ pub fn evaluate(
                     Some(a) => a[i].point(t, faces),
                     None => t[i],
                 };
-                err.push((0..3).map(|k| (v[i][k] - q[k]).powi(2)).sum::<f64>().sqrt());
-                surf += bvh.distance(v[i]);
+                let e = (0..3).map(|k| (v[i][k] - q[k]).powi(2)).sum::<f64>().sqrt();
+                err.push(e);
+                // q lies on the truth surface, so e bounds the surface distance.
+                surf += bvh.distance_within(v[i], e * (1.0 + 1e-9) + 1e-9);
             }
             err.sort_by(f64::total_cmp);
             let m = idx.len().max(1) as f64;

@@ -188,6 +188,18 @@ pub fn frame_errors(
     faces: &[[u32; 3]],
     anchors: &[Anchor],
 ) -> Result<FrameErrors, EvalError> {
+    frame_errors_with(tracked, truth, faces, anchors, None)
+}
+
+/// [`frame_errors`] with the truth's hierarchy refitted from `template` (built on
+/// another frame of the same truth topology) instead of built anew. Same results.
+pub fn frame_errors_with(
+    tracked: &[[f64; 3]],
+    truth: &[[f64; 3]],
+    faces: &[[u32; 3]],
+    anchors: &[Anchor],
+    template: Option<&MeshBvh>,
+) -> Result<FrameErrors, EvalError> {
     if tracked.len() != anchors.len() {
         return Err(EvalError::Length(format!(
             "the tracked frame has {} vertices, the first frame had {}",
@@ -196,14 +208,20 @@ pub fn frame_errors(
         )));
     }
     check_mesh("tracked mesh", tracked)?;
-    let bvh = MeshBvh::new(truth, faces)?;
+    let bvh = match template {
+        Some(t) => t.refit(truth, faces)?,
+        None => MeshBvh::new(truth, faces)?,
+    };
     let idx: Vec<usize> = (0..tracked.len()).filter(|&i| anchors[i].evaluated).collect();
     let pairs: Vec<(f64, f64)> = idx
         .par_iter()
         .map(|&i| {
             let q = anchors[i].point(truth, faces);
             let p = tracked[i];
-            (norm(sub(p, q)), bvh.distance(p))
+            let drift = norm(sub(p, q));
+            // The anchored point lies on the truth surface, so the drift bounds the
+            // surface distance (the slack covers its rounding).
+            (drift, bvh.distance_within(p, drift * (1.0 + 1e-9) + 1e-9))
         })
         .collect();
     let mut drift: Vec<f64> = pairs.iter().map(|p| p.0).collect();

@@ -6,7 +6,7 @@ use rayon::prelude::*;
 
 use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Partition, PortDecl, RunCtx};
 
-use super::kernel::{anchor, frame_errors, restrict_to_observed, AnchorParams, FrameErrors};
+use super::kernel::{anchor, frame_errors_with, restrict_to_observed, AnchorParams, FrameErrors};
 use crate::io;
 use crate::register::op::read_scans;
 
@@ -137,11 +137,15 @@ impl Op for EvalTracking {
                     as u32;
             }
             let truths: Vec<&Vec<[f64; 3]>> = frames.iter().map(|(f, _)| truth_of(*f)).collect::<Result<_, _>>()?;
+            // One hierarchy over the first truth frame, refitted per frame.
+            let template = crate::evaldepth::kernel::MeshBvh::new(truths[0], &faces)
+                .map_err(|e| OpError::new(format!("subject {s} frame {f0}: {e}")))?;
             let errs: Vec<Result<FrameErrors, String>> = frames
                 .par_iter()
                 .zip(&truths)
                 .map(|((f, v), t)| {
-                    frame_errors(v, t, &faces, &anchors).map_err(|e| format!("subject {s} frame {f}: {e}"))
+                    frame_errors_with(v, t, &faces, &anchors, Some(&template))
+                        .map_err(|e| format!("subject {s} frame {f}: {e}"))
                 })
                 .collect();
             for ((f, _), e) in frames.iter().zip(errs) {

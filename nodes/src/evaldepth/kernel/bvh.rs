@@ -68,7 +68,7 @@ pub fn closest_point_on_triangle(p: V3, a: V3, b: V3, c: V3) -> V3 {
     add_scaled(add_scaled(a, ab, v), ac, w)
 }
 
-#[derive(Clone, Debug)]
+#[derive(Clone, Copy, Debug)]
 struct Node {
     lo: V3,
     hi: V3,
@@ -183,6 +183,56 @@ impl MeshBvh {
         d
     }
 
+    /// The same hierarchy over the same triangles moved to `vertices` (a later frame
+    /// of a mesh with fixed topology): triangles and boxes are recomputed bottom-up,
+    /// the tree is kept. Queries stay exact (every box bounds its triangles); only
+    /// their speed depends on how far the mesh moved since the tree was built. `faces`
+    /// must be the list the hierarchy was built from.
+    pub fn refit(&self, vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> Result<Self, EvalError> {
+        if let Some(i) = vertices.iter().position(|v| !v.iter().all(|c| c.is_finite())) {
+            return Err(EvalError::BadMesh(format!("vertex {i} is not finite")));
+        }
+        let mut tris = Vec::with_capacity(self.tris.len());
+        for &id in &self.ids {
+            let f = faces.get(id as usize).ok_or_else(|| {
+                EvalError::BadMesh(format!("face {id} of the hierarchy is beyond the {} faces given", faces.len()))
+            })?;
+            let mut t = [[0.0; 3]; 3];
+            for (k, &vi) in f.iter().enumerate() {
+                t[k] = *vertices.get(vi as usize).ok_or_else(|| {
+                    EvalError::BadMesh(format!("face {id} refers to vertex {vi}, mesh has {}", vertices.len()))
+                })?;
+            }
+            tris.push(t);
+        }
+        let mut nodes = self.nodes.clone();
+        // Children are stored after their parent: refit from the back.
+        for ni in (0..nodes.len()).rev() {
+            let n = nodes[ni];
+            let (lo, hi) = if n.count > 0 {
+                bounds(tris[n.start as usize..(n.start + n.count) as usize].iter())
+            } else {
+                let (l, r) = (&nodes[n.start as usize], &nodes[n.start as usize + 1]);
+                (std::array::from_fn(|k| l.lo[k].min(r.lo[k])), std::array::from_fn(|k| l.hi[k].max(r.hi[k])))
+            };
+            nodes[ni].lo = lo;
+            nodes[ni].hi = hi;
+        }
+        Ok(MeshBvh { tris, ids: self.ids.clone(), nodes })
+    }
+
+    /// Distance from `p` to the mesh, given `bound` >= that distance (the distance to
+    /// any point known to lie on the mesh): the search starts from it and so prunes
+    /// most of the tree at once. Exactly [`MeshBvh::distance`]; falls back to the full
+    /// search when nothing is closer than `bound`.
+    pub fn distance_within(&self, p: V3, bound: f64) -> f64 {
+        let b2 = bound * bound;
+        match self.search(p, b2) {
+            Some((_, _, d2)) => d2.sqrt(),
+            None => self.distance(p),
+        }
+    }
+
     /// Closest point on the mesh to `p` and its squared distance.
     pub fn closest(&self, p: V3) -> (V3, f64) {
         let (_, q, d2) = self.closest_on_face(p);
@@ -193,7 +243,13 @@ impl MeshBvh {
     /// hierarchy was built from (the lowest index on a tie), the point and its squared
     /// distance.
     pub fn closest_on_face(&self, p: V3) -> (usize, V3, f64) {
-        let mut best = f64::INFINITY;
+        self.search(p, f64::INFINITY).expect("a mesh has a closest point")
+    }
+
+    /// The closest triangle strictly closer than `sqrt(best)` (squared distance), or
+    /// `None` when there is none.
+    fn search(&self, p: V3, mut best: f64) -> Option<(usize, V3, f64)> {
+        let mut found = false;
         let mut best_q = self.tris[0][0];
         let mut best_id = self.ids[0];
         let mut stack: Vec<u32> = Vec::with_capacity(64);
@@ -209,10 +265,11 @@ impl MeshBvh {
                     let q = closest_point_on_triangle(p, t[0], t[1], t[2]);
                     let d = sub(p, q);
                     let d2 = dot(d, d);
-                    if d2 < best || (d2 == best && id < best_id) {
+                    if d2 < best || (found && d2 == best && id < best_id) {
                         best = d2;
                         best_q = q;
                         best_id = id;
+                        found = true;
                     }
                 }
             } else {
@@ -229,7 +286,7 @@ impl MeshBvh {
                 }
             }
         }
-        (best_id as usize, best_q, best)
+        found.then_some((best_id as usize, best_q, best))
     }
 
     /// Distance from `p` to the mesh.

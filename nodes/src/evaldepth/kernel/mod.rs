@@ -96,6 +96,26 @@ pub fn point_distances(bvh: &MeshBvh, points: &[[f64; 3]]) -> Vec<f64> {
         .collect()
 }
 
+/// [`point_distances`] given, per point, an upper bound of its distance (the distance
+/// to a point known to lie on the mesh, such as the surface point the camera ray of
+/// its pixel hits): the same distances, found with far less search.
+pub fn point_distances_within(bvh: &MeshBvh, points: &[[f64; 3]], bounds: &[f64]) -> Vec<f64> {
+    points
+        .par_iter()
+        .zip(bounds.par_iter())
+        .with_min_len(256)
+        .map(|(p, &b)| {
+            if !p.iter().all(|c| c.is_finite()) {
+                f64::INFINITY
+            } else if b.is_finite() {
+                bvh.distance_within(*p, b)
+            } else {
+                bvh.distance(*p)
+            }
+        })
+        .collect()
+}
+
 /// Percentile with linear interpolation on sorted data (numpy's default method).
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {

@@ -68,6 +68,41 @@ fn bvh_matches_brute_force() {
 }
 
 #[test]
+fn refitted_hierarchy_and_bounded_queries_match_a_fresh_build() {
+    let (v, f) = sphere([1.0, -2.0, 700.0], 80.0, 24, 12);
+    let bvh = MeshBvh::new(&v, &f).unwrap();
+    // A later frame: the sphere squashed, bulged and moved by 30 mm.
+    let w: Vec<[f64; 3]> = v
+        .iter()
+        .map(|p| [p[0] * 1.2 + 30.0, p[1] * 0.8 + 0.02 * p[0] * p[0] / 80.0, p[2] - 10.0 + 0.1 * p[1]])
+        .collect();
+    let fresh = MeshBvh::new(&w, &f).unwrap();
+    let refit = bvh.refit(&w, &f).unwrap();
+    let mut s = 777u64;
+    for _ in 0..300 {
+        let mut p = [0.0; 3];
+        for c in p.iter_mut() {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            *c = ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 260.0;
+        }
+        p[2] += 700.0;
+        let d = fresh.distance(p);
+        assert!((d - brute(p, &w, &f)).abs() < 1e-9);
+        assert_eq!(refit.distance(p).to_bits(), d.to_bits());
+        // A bound from any mesh point (here vertex 5) gives the same distance; so does
+        // a bound that is exactly the distance, and one below it (falls back).
+        let b = (0..3).map(|k| (p[k] - w[5][k]).powi(2)).sum::<f64>().sqrt();
+        assert_eq!(refit.distance_within(p, b).to_bits(), d.to_bits());
+        assert_eq!(fresh.distance_within(p, d).to_bits(), d.to_bits());
+        assert_eq!(fresh.distance_within(p, 0.5 * d).to_bits(), d.to_bits());
+    }
+    assert!(bvh.refit(&w[..10], &f).is_err());
+    let mut bad = w.clone();
+    bad[3][1] = f64::NAN;
+    assert!(bvh.refit(&bad, &f).is_err());
+}
+
+#[test]
 fn summary_figures_and_completeness() {
     // Plane z = 100, points at known heights.
     let v = vec![[-10.0, -10.0, 100.0], [10.0, -10.0, 100.0], [10.0, 10.0, 100.0], [-10.0, 10.0, 100.0]];
