@@ -74,7 +74,7 @@ impl Op for TrackFine {
          sequence). A frame whose fit keeps too few inliers is flagged in `quality` and keeps its starting mesh."
     }
     fn version(&self) -> u32 {
-        2
+        3
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![
@@ -87,8 +87,8 @@ impl Op for TrackFine {
             ParamDecl::new(
                 "prior_weight",
                 ParamTy::Float { min: Some(0.0), max: None },
-                0.1,
-                "weight (1/mm^2) of the prior that keeps the FFD near its start, w |d|^2 / n over the active control displacements: the distance data see motion along the normals only, so without it the fit may slide the surface along itself",
+                0.03,
+                "weight (1/mm^2) of the prior that keeps the FFD near its start, w |d|^2 / n over the active control displacements: the distance data see motion along the normals only, so without it the fit may slide the surface along itself (0.03: lowest drift on track-small among 0.03, 0.1, 0.3, 1)",
             ),
             ParamDecl::new(
                 "refine",
@@ -99,8 +99,8 @@ impl Op for TrackFine {
             ParamDecl::new(
                 "feature_constraints",
                 ParamTy::Bool,
-                true,
-                "hold the named feature points (with `features` connected) at their coarse-tracked positions projected onto the scan, as hard constraints of the fine fit: without them the FFD may slide the surface along itself (an affine motion costs no bending energy), with them the fine fit keeps the coarse tracker's correspondence at the features and corrects the shape between them",
+                false,
+                "hold the named feature points (with `features` connected) at their coarse-tracked positions projected onto the scan, as hard constraints of the fine fit. Off by default: the coarse positions carry the coarse tracker's own error and the projection onto the scan adds a tangential one at steep features (lip and eye corners), and pinning the FFD there raised the drift above the coarse tracker's (track-small mean 1.47 mm with, 1.01 without, coarse 1.34); the prior above is what keeps the surface from sliding",
             ),
             ParamDecl::new(
                 "min_inlier_fraction",
