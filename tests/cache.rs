@@ -125,6 +125,55 @@ fn a_corrupt_or_truncated_entry_is_reported_and_recomputed() {
 }
 
 #[test]
+fn damage_that_keeps_size_and_time_is_caught_when_the_table_is_loaded() {
+    // The verified note lets a lookup skip re-hashing files whose size and mtime are
+    // unchanged; a byte flipped under the file system (size and mtime kept) is then
+    // found by the checksum of the load, which also drops the note, so the next run
+    // finds the entry corrupt and recomputes it.
+    let dir = tempfile::tempdir().unwrap();
+    let g = write(&dir.path().join("g.toml"), DIAMOND);
+    run(&g, &[], 2);
+    let out = dir.path().join("out/both.arrow");
+    let reference = file_hash(&out);
+    let cache = dir.path().join(".faceflow/cache");
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    // A rerun notes every entry as verified (written files are older than the note).
+    assert!(run(&g, &[], 2).ok());
+    let arrows: Vec<_> =
+        entry_files(&cache).into_iter().filter(|p| p.extension().is_some_and(|e| e == "arrow")).collect();
+    for f in &arrows {
+        let t = std::fs::metadata(f).unwrap().modified().unwrap();
+        let mut bytes = std::fs::read(f).unwrap();
+        let mid = bytes.len() / 2;
+        bytes[mid] ^= 0x40;
+        std::fs::write(f, &bytes).unwrap();
+        std::fs::File::options().write(true).open(f).unwrap().set_modified(t).unwrap();
+    }
+    // Nothing reads a table: the damage is not seen, nothing is recomputed.
+    let r = run(&g, &[], 2);
+    assert!(r.ok() && r.corrupt.is_empty() && r.computed().is_empty(), "{:?} {:?}", r.corrupt, r.computed());
+    // The export needs its table again: the load finds the damage, the run fails
+    // naming the corrupt entry and drops it. Each rerun gets one entry further (here
+    // every entry is damaged, and a failure stops the node's dependents), until
+    // everything is recomputed and the export is as before; no damaged byte is ever
+    // exported.
+    std::fs::remove_file(&out).unwrap();
+    let mut runs = 0;
+    loop {
+        let r = run(&g, &[], 2);
+        runs += 1;
+        if r.ok() {
+            break;
+        }
+        assert!(!out.exists(), "a corrupt table must not be exported");
+        assert!(r.failures.iter().all(|(_, m)| m.contains("corrupt")), "{:?}", r.failures);
+        assert!(runs <= arrows.len() + 1, "no recovery after {runs} runs: {:?}", r.failures);
+    }
+    assert!(runs >= 2);
+    assert_eq!(file_hash(&out), reference);
+}
+
+#[test]
 fn a_half_written_entry_is_never_used() {
     let dir = tempfile::tempdir().unwrap();
     let g = write(&dir.path().join("g.toml"), DIAMOND);

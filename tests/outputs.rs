@@ -209,11 +209,21 @@ path = "out/embedding.csv"
     std::fs::write(&csv, "edited by hand\n").unwrap();
     let r = common::run(&g, &[], 2);
     assert_eq!(outcome(&r, "plot"), Outcome::Computed);
-    assert_eq!((common::file_hash(&png), common::file_hash(&csv)), (h_png.clone(), h_csv));
+    assert_eq!((common::file_hash(&png), common::file_hash(&csv)), (h_png.clone(), h_csv.clone()));
     std::fs::write(&png, b"not a png").unwrap();
     let r = common::run(&g, &[], 2);
     assert_eq!(outcome(&r, "plot"), Outcome::Computed);
     assert_eq!(common::file_hash(&png), h_png);
+    // An edit that keeps the size (the stamp's size and time no longer both match, so
+    // the hash decides) is restored too, also right after a run.
+    let mut same_size = std::fs::read(&csv).unwrap();
+    same_size[0] ^= 1;
+    std::fs::write(&csv, &same_size).unwrap();
+    let _ = common::run(&g, &[], 2);
+    assert_eq!(common::file_hash(&csv), h_csv);
+    std::fs::write(&csv, &same_size).unwrap();
+    let _ = common::run(&g, &[], 2);
+    assert_eq!(common::file_hash(&csv), h_csv);
     // A changed input runs the sink again.
     let r = common::run(&g, &["lle.k=7"], 2);
     assert_eq!(outcome(&r, "plot"), Outcome::Computed);

@@ -121,7 +121,7 @@ static UNIQUE: AtomicU64 = AtomicU64::new(0);
 impl Cache {
     /// Opens (creating if needed) a cache folder.
     pub fn open(root: &Path) -> Result<Cache, CacheError> {
-        for sub in ["entries", "tmp", "locks"] {
+        for sub in ["entries", "tmp", "locks", "verified"] {
             let p = root.join(sub);
             fs::create_dir_all(&p).map_err(io_err(&p))?;
         }
@@ -144,7 +144,10 @@ impl Cache {
         self.root.join("entries").join(&key[..2.min(key.len())]).join(key)
     }
 
-    /// Looks up and verifies an entry (reads every file once to check its checksum).
+    /// Looks up and verifies an entry: reads every file once to check its checksum,
+    /// unless every file still has the size and modification time it had when its
+    /// checksum last matched here (then nothing is read; [`Cache::load`] checks the
+    /// checksum of what it reads anyway).
     pub fn lookup(&self, key: &str) -> Lookup {
         let dir = self.entry_dir(key);
         let mpath = dir.join("manifest.json");
@@ -160,6 +163,10 @@ impl Cache {
         if m.key != key || m.format != FORMAT {
             return self.corrupt(key, "manifest names another key or format".into());
         }
+        let files: Vec<PathBuf> = m.ports.values().map(|pe| dir.join(&pe.file)).collect();
+        if self.memo_holds(key, &files) {
+            return Lookup::Hit(m);
+        }
         for (port, pe) in &m.ports {
             let p = dir.join(&pe.file);
             match crate::hash::hash_file(&p) {
@@ -168,7 +175,68 @@ impl Cache {
                 Err(e) => return self.corrupt(key, format!("cannot read port `{port}`: {e}")),
             }
         }
+        self.write_memo(key, &files);
         Lookup::Hit(m)
+    }
+
+    /// Where the note of an entry's verified files lives (size and modification time of
+    /// each port file when its checksum last matched).
+    fn memo_path(&self, key: &str) -> PathBuf {
+        self.root.join("verified").join(key)
+    }
+
+    fn stat_line(p: &Path) -> Option<String> {
+        let md = fs::metadata(p).ok()?;
+        let t = md.modified().ok()?.duration_since(UNIX_EPOCH).ok()?.as_nanos();
+        Some(format!("{} {t}", md.len()))
+    }
+
+    /// Whether every file still has the size and modification time noted when its
+    /// checksum last matched, and is strictly older than the note (so a change within
+    /// the same clock tick is not trusted, as git treats racy timestamps).
+    fn memo_holds(&self, key: &str, files: &[PathBuf]) -> bool {
+        let mp = self.memo_path(key);
+        let (Ok(text), Ok(md)) = (fs::read_to_string(&mp), fs::metadata(&mp)) else {
+            return false;
+        };
+        let Some(note_t) = md.modified().ok().and_then(|t| t.duration_since(UNIX_EPOCH).ok()).map(|d| d.as_nanos())
+        else {
+            return false;
+        };
+        let lines: Vec<&str> = text.lines().collect();
+        lines.len() == files.len()
+            && files.iter().zip(&lines).all(|(f, l)| {
+                Self::stat_line(f).is_some_and(|now| {
+                    now == *l && now.split(' ').nth(1).and_then(|t| t.parse::<u128>().ok()).is_some_and(|t| t < note_t)
+                })
+            })
+    }
+
+    fn write_memo(&self, key: &str, files: &[PathBuf]) {
+        let mut text = String::new();
+        for f in files {
+            let Some(l) = Self::stat_line(f) else {
+                return;
+            };
+            text.push_str(&l);
+            text.push('\n');
+        }
+        let mp = self.memo_path(key);
+        let Some(dir) = mp.parent() else {
+            return;
+        };
+        if fs::create_dir_all(dir).is_err() {
+            return;
+        }
+        let tmp = self.unique_tmp("memo");
+        if fs::write(&tmp, text).is_ok() && fs::rename(&tmp, &mp).is_err() {
+            let _ = fs::remove_file(&tmp);
+        }
+    }
+
+    /// Forgets that an entry was verified (its next lookup reads every file again).
+    pub fn forget_verified(&self, key: &str) {
+        let _ = fs::remove_file(self.memo_path(key));
     }
 
     /// Reads an entry's manifest without reading its files (their checksums are
@@ -199,6 +267,7 @@ impl Cache {
 
     /// Removes an entry (moving it aside first so readers never see half of it).
     pub fn remove(&self, key: &str) {
+        self.forget_verified(key);
         let dir = self.entry_dir(key);
         let aside = self.unique_tmp("trash");
         if fs::rename(&dir, &aside).is_ok() {
@@ -215,6 +284,9 @@ impl Cache {
         let p = self.entry_dir(&m.key).join(&pe.file);
         let bytes = fs::read(&p).map_err(io_err(&p))?;
         if blake3::hash(&bytes).to_hex().as_str() != pe.blake3 {
+            // Proven damaged: drop the entry (and its note), so that a rerun
+            // recomputes it instead of trusting it again.
+            self.remove(&m.key);
             return Err(CacheError::Corrupt {
                 key: m.key.clone(),
                 reason: format!("checksum mismatch in {}", p.display()),
@@ -264,6 +336,9 @@ impl Cache {
                 if let Ok(d) = File::open(parent) {
                     let _ = d.sync_all();
                 }
+                // The files were just written and fsynced with these checksums.
+                let files: Vec<PathBuf> = m.ports.values().map(|pe| dst.join(&pe.file)).collect();
+                self.write_memo(key, &files);
                 Ok(m)
             }
             Err(_) if dst.join("manifest.json").exists() => {
@@ -397,7 +472,7 @@ impl Cache {
 
     /// Removes everything.
     pub fn clear(&self) -> Result<(), CacheError> {
-        for sub in ["entries", "tmp", "locks"] {
+        for sub in ["entries", "tmp", "locks", "verified"] {
             let p = self.root.join(sub);
             if p.exists() {
                 fs::remove_dir_all(&p).map_err(io_err(&p))?;

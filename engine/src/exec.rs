@@ -714,14 +714,16 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
                 opts.cache.root().join("exports").join(h.finish_hex())
             });
             let current = stamp.as_ref().and_then(|p| std::fs::read_to_string(p).ok());
-            if current.is_some() && current == file_hash(&ex.path.display().to_string()) {
-                exported.push(ex.path.display().to_string());
-                continue;
+            if let (Some(c), Some(p)) = (&current, &stamp) {
+                if export_unchanged(c, &ex.path, p) {
+                    exported.push(ex.path.display().to_string());
+                    continue;
+                }
             }
             match outputs.get(&node.id, &ex.port).and_then(|b| table::write_table(&ex.path, &b)) {
                 Ok(()) => {
                     if let (Some(p), Some(h)) = (&stamp, file_hash(&ex.path.display().to_string())) {
-                        let _ = write_stamp(p, &h);
+                        let _ = write_stamp(p, &export_stamp_text(&h, &ex.path));
                     }
                     exported.push(ex.path.display().to_string())
                 }
@@ -1486,6 +1488,48 @@ fn file_hash(path: &str) -> Option<String> {
     Some(h.finalize().to_hex().to_string())
 }
 
+/// Size and modification time (ns since the epoch) of a file, as the stamp notes them.
+fn file_stat(path: &std::path::Path) -> Option<(u64, u128)> {
+    let m = std::fs::metadata(path).ok()?;
+    let t = m.modified().ok()?.duration_since(std::time::UNIX_EPOCH).ok()?.as_nanos();
+    Some((m.len(), t))
+}
+
+/// An export stamp: the file's blake3, then its size and modification time.
+fn export_stamp_text(hash: &str, path: &std::path::Path) -> String {
+    match file_stat(path) {
+        Some((len, t)) => format!("{hash} {len} {t}"),
+        None => hash.to_string(),
+    }
+}
+
+/// Whether the export file still holds what the stamp says was written: when its size
+/// and modification time are the ones noted (and it is older than the stamp), without
+/// reading it, as make and rsync judge files; otherwise by its blake3, and a match
+/// renews the stamp.
+fn export_unchanged(stamp_text: &str, path: &std::path::Path, stamp: &std::path::Path) -> bool {
+    let mut parts = stamp_text.split_whitespace();
+    let Some(hash) = parts.next() else {
+        return false;
+    };
+    let noted = match (parts.next().and_then(|x| x.parse::<u64>().ok()), parts.next().and_then(|x| x.parse().ok())) {
+        (Some(len), Some(t)) => Some((len, t)),
+        _ => None,
+    };
+    // As git does against racy timestamps: trust the noted time only when the file is
+    // strictly older than the stamp, so an edit in the same clock tick as the export
+    // (same size) is still caught by the hash.
+    let now = file_stat(path);
+    if noted.is_some() && noted == now && now.zip(file_stat(stamp)).is_some_and(|(f, st)| f.1 < st.1) {
+        return true;
+    }
+    if file_hash(&path.display().to_string()).as_deref() == Some(hash) {
+        let _ = write_stamp(stamp, &export_stamp_text(hash, path));
+        return true;
+    }
+    false
+}
+
 /// Writes a stamp file atomically (temporary file, then rename).
 fn write_stamp(path: &std::path::Path, text: &str) -> std::io::Result<()> {
     let dir = path.parent().expect("stamps live in a folder");
@@ -1529,8 +1573,49 @@ fn sink_stamp_hit(cache: &Cache, stamp_key: &str, port: &str) -> Option<RecordBa
     let listing = cache.load(&m, port).ok()?;
     let col = |n: &str| listing.column_by_name(n).and_then(|c| c.as_any().downcast_ref::<StringArray>().cloned());
     let (paths, hashes) = (col("path")?, col("blake3")?);
+    // Fast path: every file has the size and modification time noted when the stamp was
+    // made, and is older than that note (see `export_unchanged`); no file is read.
+    let note = sink_stat_path(cache, stamp_key);
+    let noted = std::fs::read_to_string(&note).ok();
+    let note_time = file_stat(&note).map(|s| s.1);
+    if let (Some(text), Some(nt)) = (&noted, note_time) {
+        let lines: Vec<&str> = text.lines().collect();
+        let fast = lines.len() == paths.len()
+            && (0..paths.len()).all(|i| {
+                let p = std::path::Path::new(paths.value(i));
+                match file_stat(p) {
+                    Some((len, t)) => t < nt && lines[i] == format!("{len} {t}\t{}", paths.value(i)),
+                    None => false,
+                }
+            });
+        if fast {
+            return Some(listing);
+        }
+    }
     let unchanged = (0..paths.len()).all(|i| file_hash(paths.value(i)).as_deref() == Some(hashes.value(i)));
+    if unchanged {
+        note_sink_files(cache, stamp_key, &paths);
+    }
     unchanged.then_some(listing)
+}
+
+/// Where a sink stamp's note of its files' sizes and modification times lives.
+fn sink_stat_path(cache: &Cache, stamp_key: &str) -> std::path::PathBuf {
+    cache.root().join("exports").join(format!("sink-{stamp_key}.stat"))
+}
+
+/// Notes each listed file's size and modification time next to a sink stamp, so that
+/// a rerun can tell the files are unchanged without hashing them.
+fn note_sink_files(cache: &Cache, stamp_key: &str, paths: &arrow_array::StringArray) {
+    use arrow_array::Array;
+    let mut text = String::new();
+    for i in 0..paths.len() {
+        let Some((len, t)) = file_stat(std::path::Path::new(paths.value(i))) else {
+            return;
+        };
+        text.push_str(&format!("{len} {t}\t{}\n", paths.value(i)));
+    }
+    let _ = write_stamp(&sink_stat_path(cache, stamp_key), &text);
 }
 
 /// Runs a finisher: like a sink without inputs, with a view of the run.
@@ -1614,6 +1699,11 @@ fn run_sink(
                 .map_err(|e| format!("node `{}` (op `{}`): output `{port}`: {e}", node.id, node.op.name()))?;
             // A stamp that cannot be stored only costs a rerun next time.
             let _ = cache.store(sk, node.op.name(), &node.id, None, &[(port.to_string(), &stamped, None)], 0);
+            if let Some(paths) =
+                stamped.column_by_name("path").and_then(|c| c.as_any().downcast_ref::<arrow_array::StringArray>())
+            {
+                note_sink_files(cache, sk, paths);
+            }
             outputs.insert(port.to_string(), stamped);
         }
     }

@@ -87,8 +87,8 @@ impl Op for TrackFine {
             ParamDecl::new(
                 "prior_weight",
                 ParamTy::Float { min: Some(0.0), max: None },
-                0.03,
-                "weight (1/mm^2) of the prior that keeps the FFD near its start, w |d|^2 / n over the active control displacements: the distance data see motion along the normals only, so without it the fit may slide the surface along itself (0.03: lowest drift on track-small among 0.03, 0.1, 0.3, 1)",
+                0.1,
+                "weight (1/mm^2) of the prior that keeps the FFD near its start, w |d|^2 / n over the active control displacements: the distance data see motion along the normals only, so without it the fit may slide the surface along itself (paper.toml, 3 x 150 frames: 0.1 gives mean drift 0.42 mm and transfer 0.53 mm, 0.03 gives 0.49 and 0.67)",
             ),
             ParamDecl::new(
                 "refine",
@@ -100,7 +100,7 @@ impl Op for TrackFine {
                 "feature_constraints",
                 ParamTy::Bool,
                 false,
-                "hold the named feature points (with `features` connected) at their coarse-tracked positions projected onto the scan, as hard constraints of the fine fit. Off by default: the coarse positions carry the coarse tracker's own error and the projection onto the scan adds a tangential one at steep features (lip and eye corners), and pinning the FFD there raised the drift above the coarse tracker's (track-small mean 1.47 mm with, 1.01 without, coarse 1.34); the prior above is what keeps the surface from sliding",
+                "hold the named feature points (with `features` connected) at their coarse-tracked positions projected onto the scan, as hard constraints of the fine fit. Off by default: the coarse positions carry the coarse tracker's own error and the projection onto the scan adds a tangential one at steep features (lip and eye corners), and pinning the FFD there raised the drift above the coarse tracker's (paper.toml, 3 x 150 frames: mean 0.78 mm with, 0.42 without, coarse 0.42; track-small 1.47 with, 1.01 without, coarse 1.34); the prior above is what keeps the surface from sliding",
             ),
             ParamDecl::new(
                 "min_inlier_fraction",
