@@ -991,6 +991,26 @@ fn compute_node(
     let stop = std::sync::atomic::AtomicBool::new(false);
     let results: Vec<std::sync::Mutex<Option<Result<UnitDone, UnitError>>>> =
         (0..todo).map(|_| std::sync::Mutex::new(None)).collect();
+    // Events go out in unit order (as soon as every earlier unit has reported), so
+    // logs and run summaries do not depend on which unit finished first.
+    let pending: std::sync::Mutex<(usize, Vec<Option<Option<Event>>>)> =
+        std::sync::Mutex::new((0, (0..todo).map(|_| None).collect()));
+    let release = |ui: usize, ev: Option<Event>| {
+        let mut p = pending.lock().unwrap_or_else(|e| e.into_inner());
+        p.1[ui] = Some(ev);
+        while p.0 < todo {
+            let i = p.0;
+            match p.1[i].take() {
+                Some(e) => {
+                    if let Some(e) = e {
+                        emit(e);
+                    }
+                    p.0 += 1;
+                }
+                None => break,
+            }
+        }
+    };
     let work = || loop {
         if stop.load(std::sync::atomic::Ordering::SeqCst) {
             break;
@@ -1005,15 +1025,15 @@ fn compute_node(
         let node_id = node.id.clone();
         let frac = move |f: f64| progress.progress(&node_id, (ui as f64 + f) / todo as f64);
         let r = compute_unit(node, registry, unit, inputs, cache, threads, &frac, &pool);
-        match &r {
-            Ok(UnitDone::Cached(_)) => emit(Event {
+        let ev = match &r {
+            Ok(UnitDone::Cached(_)) => Some(Event {
                 node: node.id.clone(),
                 partition: unit.subject.clone(),
                 outcome: Outcome::Cached,
                 reason: None,
                 wall_ms: 0,
             }),
-            Ok(UnitDone::Computed(_, ms)) => emit(Event {
+            Ok(UnitDone::Computed(_, ms)) => Some(Event {
                 node: node.id.clone(),
                 partition: unit.subject.clone(),
                 outcome: Outcome::Computed,
@@ -1022,18 +1042,17 @@ fn compute_node(
             }),
             Err(UnitError { message, op_ms }) => {
                 stop.store(true, std::sync::atomic::Ordering::SeqCst);
-                if let Some(ms) = op_ms {
-                    emit(Event {
-                        node: node.id.clone(),
-                        partition: unit.subject.clone(),
-                        outcome: Outcome::Failed,
-                        reason: Some(message.clone()),
-                        wall_ms: *ms,
-                    });
-                }
+                op_ms.map(|ms| Event {
+                    node: node.id.clone(),
+                    partition: unit.subject.clone(),
+                    outcome: Outcome::Failed,
+                    reason: Some(message.clone()),
+                    wall_ms: ms,
+                })
             }
-        }
+        };
         *results[ui].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
+        release(ui, ev);
     };
     if workers == 1 {
         work();
