@@ -164,7 +164,8 @@ impl Cache {
             return self.corrupt(key, "manifest names another key or format".into());
         }
         let files: Vec<PathBuf> = m.ports.values().map(|pe| dir.join(&pe.file)).collect();
-        if self.memo_holds(key, &files) {
+        let files: Vec<&Path> = files.iter().map(PathBuf::as_path).collect();
+        if crate::hash::stat_note_holds(&self.memo_path(key), &files) {
             return Lookup::Hit(m);
         }
         for (port, pe) in &m.ports {
@@ -175,63 +176,14 @@ impl Cache {
                 Err(e) => return self.corrupt(key, format!("cannot read port `{port}`: {e}")),
             }
         }
-        self.write_memo(key, &files);
+        crate::hash::write_stat_note(&self.memo_path(key), &files);
         Lookup::Hit(m)
     }
 
     /// Where the note of an entry's verified files lives (size and modification time of
-    /// each port file when its checksum last matched).
+    /// each port file when its checksum last matched; see [`crate::hash::stat_note_holds`]).
     fn memo_path(&self, key: &str) -> PathBuf {
         self.root.join("verified").join(key)
-    }
-
-    fn stat_line(p: &Path) -> Option<String> {
-        let md = fs::metadata(p).ok()?;
-        let t = md.modified().ok()?.duration_since(UNIX_EPOCH).ok()?.as_nanos();
-        Some(format!("{} {t}", md.len()))
-    }
-
-    /// Whether every file still has the size and modification time noted when its
-    /// checksum last matched, and is strictly older than the note (so a change within
-    /// the same clock tick is not trusted, as git treats racy timestamps).
-    fn memo_holds(&self, key: &str, files: &[PathBuf]) -> bool {
-        let mp = self.memo_path(key);
-        let (Ok(text), Ok(md)) = (fs::read_to_string(&mp), fs::metadata(&mp)) else {
-            return false;
-        };
-        let Some(note_t) = md.modified().ok().and_then(|t| t.duration_since(UNIX_EPOCH).ok()).map(|d| d.as_nanos())
-        else {
-            return false;
-        };
-        let lines: Vec<&str> = text.lines().collect();
-        lines.len() == files.len()
-            && files.iter().zip(&lines).all(|(f, l)| {
-                Self::stat_line(f).is_some_and(|now| {
-                    now == *l && now.split(' ').nth(1).and_then(|t| t.parse::<u128>().ok()).is_some_and(|t| t < note_t)
-                })
-            })
-    }
-
-    fn write_memo(&self, key: &str, files: &[PathBuf]) {
-        let mut text = String::new();
-        for f in files {
-            let Some(l) = Self::stat_line(f) else {
-                return;
-            };
-            text.push_str(&l);
-            text.push('\n');
-        }
-        let mp = self.memo_path(key);
-        let Some(dir) = mp.parent() else {
-            return;
-        };
-        if fs::create_dir_all(dir).is_err() {
-            return;
-        }
-        let tmp = self.unique_tmp("memo");
-        if fs::write(&tmp, text).is_ok() && fs::rename(&tmp, &mp).is_err() {
-            let _ = fs::remove_file(&tmp);
-        }
     }
 
     /// Forgets that an entry was verified (its next lookup reads every file again).
@@ -338,7 +290,10 @@ impl Cache {
                 }
                 // The files were just written and fsynced with these checksums.
                 let files: Vec<PathBuf> = m.ports.values().map(|pe| dst.join(&pe.file)).collect();
-                self.write_memo(key, &files);
+                crate::hash::write_stat_note(
+                    &self.memo_path(key),
+                    &files.iter().map(PathBuf::as_path).collect::<Vec<_>>(),
+                );
                 Ok(m)
             }
             Err(_) if dst.join("manifest.json").exists() => {

@@ -713,17 +713,16 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
                 h.str(&ex.path.display().to_string());
                 opts.cache.root().join("exports").join(h.finish_hex())
             });
-            let current = stamp.as_ref().and_then(|p| std::fs::read_to_string(p).ok());
-            if let (Some(c), Some(p)) = (&current, &stamp) {
-                if export_unchanged(c, &ex.path, p) {
-                    exported.push(ex.path.display().to_string());
-                    continue;
-                }
+            if stamp.as_ref().is_some_and(|p| export_unchanged(p, &ex.path)) {
+                exported.push(ex.path.display().to_string());
+                continue;
             }
             match outputs.get(&node.id, &ex.port).and_then(|b| table::write_table(&ex.path, &b)) {
                 Ok(()) => {
-                    if let (Some(p), Some(h)) = (&stamp, file_hash(&ex.path.display().to_string())) {
-                        let _ = write_stamp(p, &export_stamp_text(&h, &ex.path));
+                    if let (Some(p), Some(h)) = (&stamp, file_hash(&ex.path)) {
+                        if crate::hash::write_atomic(p, &h).is_ok() {
+                            crate::hash::write_stat_note(&stat_note_of(p), &[&ex.path]);
+                        }
                     }
                     exported.push(ex.path.display().to_string())
                 }
@@ -989,26 +988,20 @@ fn compute_node(
     let workers = threads.min(todo).max(1);
     let next = std::sync::atomic::AtomicUsize::new(0);
     let stop = std::sync::atomic::AtomicBool::new(false);
-    let results: Vec<std::sync::Mutex<Option<Result<UnitDone, UnitError>>>> =
-        (0..todo).map(|_| std::sync::Mutex::new(None)).collect();
-    // Events go out in unit order (as soon as every earlier unit has reported), so
-    // logs and run summaries do not depend on which unit finished first.
-    let pending: std::sync::Mutex<(usize, Vec<Option<Option<Event>>>)> =
-        std::sync::Mutex::new((0, (0..todo).map(|_| None).collect()));
-    let release = |ui: usize, ev: Option<Event>| {
-        let mut p = pending.lock().unwrap_or_else(|e| e.into_inner());
-        p.1[ui] = Some(ev);
-        while p.0 < todo {
-            let i = p.0;
-            match p.1[i].take() {
-                Some(e) => {
-                    if let Some(e) = e {
-                        emit(e);
-                    }
-                    p.0 += 1;
-                }
-                None => break,
+    // Each unit's result and event, in unit order. Events go out in that order (as soon
+    // as every earlier unit has reported), so logs and run summaries do not depend on
+    // which unit finished first.
+    type Slot = Option<(Result<UnitDone, UnitError>, Option<Event>)>;
+    let done: std::sync::Mutex<(usize, Vec<Slot>)> = std::sync::Mutex::new((0, (0..todo).map(|_| None).collect()));
+    let report = |ui: usize, r: Result<UnitDone, UnitError>, ev: Option<Event>| {
+        let mut d = done.lock().unwrap_or_else(|e| e.into_inner());
+        let (next, slots) = &mut *d;
+        slots[ui] = Some((r, ev));
+        while let Some(Some((_, ev))) = slots.get_mut(*next) {
+            if let Some(e) = ev.take() {
+                emit(e);
             }
+            *next += 1;
         }
     };
     let work = || loop {
@@ -1051,8 +1044,7 @@ fn compute_node(
                 })
             }
         };
-        *results[ui].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
-        release(ui, ev);
+        report(ui, r, ev);
     };
     if workers == 1 {
         work();
@@ -1066,8 +1058,8 @@ fn compute_node(
     let mut manifests = Vec::with_capacity(todo);
     let mut computed_ms = 0;
     let mut computed_any = false;
-    for slot in results {
-        match slot.into_inner().unwrap_or_else(|e| e.into_inner()) {
+    for slot in done.into_inner().unwrap_or_else(|e| e.into_inner()).1 {
+        match slot.map(|(r, _)| r) {
             Some(Ok(UnitDone::Cached(m))) => manifests.push(m),
             Some(Ok(UnitDone::Computed(m, ms))) => {
                 computed_ms += ms;
@@ -1075,13 +1067,10 @@ fn compute_node(
                 manifests.push(m);
             }
             Some(Err(UnitError { message, .. })) => return Err(message),
-            // Not started because an earlier-started unit failed; that failure is
-            // reported from its own slot (a later unit's failure is found above).
-            None => continue,
+            // Units start in order and only a failure stops them, so a unit that never
+            // started comes after a failed one, which returned above.
+            None => return Err(format!("node `{}`: a unit did not run", node.id)),
         }
-    }
-    if manifests.len() < todo {
-        return Err(format!("node `{}`: not every unit finished", node.id));
     }
     let ports = port_states(node, plan, manifests.clone());
     let record = NodeRecord::finished(
@@ -1500,63 +1489,33 @@ fn memory_ports(node: &Node, key: &str, outputs: &crate::op::Outputs) -> Vec<Arc
 }
 
 /// The blake3 of a file, hex, or `None` when it cannot be read.
-fn file_hash(path: &str) -> Option<String> {
-    let mut h = blake3::Hasher::new();
-    let mut f = std::fs::File::open(path).ok()?;
-    std::io::copy(&mut f, &mut h).ok()?;
-    Some(h.finalize().to_hex().to_string())
+fn file_hash(path: &std::path::Path) -> Option<String> {
+    crate::hash::hash_file(path).ok()
 }
 
-/// Size and modification time (ns since the epoch) of a file, as the stamp notes them.
-fn file_stat(path: &std::path::Path) -> Option<(u64, u128)> {
-    let m = std::fs::metadata(path).ok()?;
-    let t = m.modified().ok()?.duration_since(std::time::UNIX_EPOCH).ok()?.as_nanos();
-    Some((m.len(), t))
+/// The note of sizes and modification times kept beside a stamp.
+fn stat_note_of(stamp: &std::path::Path) -> std::path::PathBuf {
+    let mut n = stamp.as_os_str().to_owned();
+    n.push(".stat");
+    std::path::PathBuf::from(n)
 }
 
-/// An export stamp: the file's blake3, then its size and modification time.
-fn export_stamp_text(hash: &str, path: &std::path::Path) -> String {
-    match file_stat(path) {
-        Some((len, t)) => format!("{hash} {len} {t}"),
-        None => hash.to_string(),
-    }
-}
-
-/// Whether the export file still holds what the stamp says was written: when its size
-/// and modification time are the ones noted (and it is older than the stamp), without
-/// reading it, as make and rsync judge files; otherwise by its blake3, and a match
-/// renews the stamp.
-fn export_unchanged(stamp_text: &str, path: &std::path::Path, stamp: &std::path::Path) -> bool {
-    let mut parts = stamp_text.split_whitespace();
-    let Some(hash) = parts.next() else {
+/// Whether the export file still holds what its stamp (its blake3 as written) says:
+/// when the note beside the stamp vouches for its size and modification time, without
+/// reading it; otherwise by its blake3, and a match renews the note.
+fn export_unchanged(stamp: &std::path::Path, path: &std::path::Path) -> bool {
+    let Ok(text) = std::fs::read_to_string(stamp) else {
         return false;
     };
-    let noted = match (parts.next().and_then(|x| x.parse::<u64>().ok()), parts.next().and_then(|x| x.parse().ok())) {
-        (Some(len), Some(t)) => Some((len, t)),
-        _ => None,
-    };
-    // As git does against racy timestamps: trust the noted time only when the file is
-    // strictly older than the stamp, so an edit in the same clock tick as the export
-    // (same size) is still caught by the hash.
-    let now = file_stat(path);
-    if noted.is_some() && noted == now && now.zip(file_stat(stamp)).is_some_and(|(f, st)| f.1 < st.1) {
+    let note = stat_note_of(stamp);
+    if crate::hash::stat_note_holds(&note, &[path]) {
         return true;
     }
-    if file_hash(&path.display().to_string()).as_deref() == Some(hash) {
-        let _ = write_stamp(stamp, &export_stamp_text(hash, path));
-        return true;
+    let same = text.split_whitespace().next().is_some_and(|h| file_hash(path).as_deref() == Some(h));
+    if same {
+        crate::hash::write_stat_note(&note, &[path]);
     }
-    false
-}
-
-/// Writes a stamp file atomically (temporary file, then rename).
-fn write_stamp(path: &std::path::Path, text: &str) -> std::io::Result<()> {
-    let dir = path.parent().expect("stamps live in a folder");
-    std::fs::create_dir_all(dir)?;
-    let tmp =
-        dir.join(format!(".{}.{}", std::process::id(), path.file_name().and_then(|n| n.to_str()).unwrap_or("stamp")));
-    std::fs::write(&tmp, text)?;
-    std::fs::rename(&tmp, path)
+    same
 }
 
 /// A sink's listing with a `blake3` column: the hash of every listed file as written.
@@ -1568,7 +1527,8 @@ fn stamp_listing(listing: &RecordBatch) -> Result<RecordBatch, String> {
         .ok_or("a sink's file listing needs a Utf8 column `path`")?;
     let hashes: Vec<String> = (0..paths.len())
         .map(|i| {
-            file_hash(paths.value(i)).ok_or_else(|| format!("cannot read back the file it wrote, {}", paths.value(i)))
+            file_hash(std::path::Path::new(paths.value(i)))
+                .ok_or_else(|| format!("cannot read back the file it wrote, {}", paths.value(i)))
         })
         .collect::<Result<_, _>>()?;
     let mut fields: Vec<arrow_schema::Field> = listing.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
@@ -1592,28 +1552,14 @@ fn sink_stamp_hit(cache: &Cache, stamp_key: &str, port: &str) -> Option<RecordBa
     let listing = cache.load(&m, port).ok()?;
     let col = |n: &str| listing.column_by_name(n).and_then(|c| c.as_any().downcast_ref::<StringArray>().cloned());
     let (paths, hashes) = (col("path")?, col("blake3")?);
-    // Fast path: every file has the size and modification time noted when the stamp was
-    // made, and is older than that note (see `export_unchanged`); no file is read.
+    let files: Vec<&std::path::Path> = (0..paths.len()).map(|i| std::path::Path::new(paths.value(i))).collect();
     let note = sink_stat_path(cache, stamp_key);
-    let noted = std::fs::read_to_string(&note).ok();
-    let note_time = file_stat(&note).map(|s| s.1);
-    if let (Some(text), Some(nt)) = (&noted, note_time) {
-        let lines: Vec<&str> = text.lines().collect();
-        let fast = lines.len() == paths.len()
-            && (0..paths.len()).all(|i| {
-                let p = std::path::Path::new(paths.value(i));
-                match file_stat(p) {
-                    Some((len, t)) => t < nt && lines[i] == format!("{len} {t}\t{}", paths.value(i)),
-                    None => false,
-                }
-            });
-        if fast {
-            return Some(listing);
-        }
+    if crate::hash::stat_note_holds(&note, &files) {
+        return Some(listing);
     }
-    let unchanged = (0..paths.len()).all(|i| file_hash(paths.value(i)).as_deref() == Some(hashes.value(i)));
+    let unchanged = files.iter().zip(0..).all(|(f, i)| file_hash(f).as_deref() == Some(hashes.value(i)));
     if unchanged {
-        note_sink_files(cache, stamp_key, &paths);
+        crate::hash::write_stat_note(&note, &files);
     }
     unchanged.then_some(listing)
 }
@@ -1621,20 +1567,6 @@ fn sink_stamp_hit(cache: &Cache, stamp_key: &str, port: &str) -> Option<RecordBa
 /// Where a sink stamp's note of its files' sizes and modification times lives.
 fn sink_stat_path(cache: &Cache, stamp_key: &str) -> std::path::PathBuf {
     cache.root().join("exports").join(format!("sink-{stamp_key}.stat"))
-}
-
-/// Notes each listed file's size and modification time next to a sink stamp, so that
-/// a rerun can tell the files are unchanged without hashing them.
-fn note_sink_files(cache: &Cache, stamp_key: &str, paths: &arrow_array::StringArray) {
-    use arrow_array::Array;
-    let mut text = String::new();
-    for i in 0..paths.len() {
-        let Some((len, t)) = file_stat(std::path::Path::new(paths.value(i))) else {
-            return;
-        };
-        text.push_str(&format!("{len} {t}\t{}\n", paths.value(i)));
-    }
-    let _ = write_stamp(&sink_stat_path(cache, stamp_key), &text);
 }
 
 /// Runs a finisher: like a sink without inputs, with a view of the run.
@@ -1721,7 +1653,10 @@ fn run_sink(
             if let Some(paths) =
                 stamped.column_by_name("path").and_then(|c| c.as_any().downcast_ref::<arrow_array::StringArray>())
             {
-                note_sink_files(cache, sk, paths);
+                use arrow_array::Array;
+                let files: Vec<&std::path::Path> =
+                    (0..paths.len()).map(|i| std::path::Path::new(paths.value(i))).collect();
+                crate::hash::write_stat_note(&sink_stat_path(cache, sk), &files);
             }
             outputs.insert(port.to_string(), stamped);
         }

@@ -154,6 +154,56 @@ pub fn hash_file(path: &Path) -> std::io::Result<String> {
     Ok(h.finalize().to_hex().to_string())
 }
 
+/// Size and modification time (ns since the epoch) of a file.
+pub fn file_stat(path: &Path) -> Option<(u64, u128)> {
+    let m = std::fs::metadata(path).ok()?;
+    let t = m.modified().ok()?.duration_since(std::time::UNIX_EPOCH).ok()?.as_nanos();
+    Some((m.len(), t))
+}
+
+/// Writes a small file atomically: a temporary file beside it, then a rename.
+pub fn write_atomic(path: &Path, text: &str) -> std::io::Result<()> {
+    static UNIQUE: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let dir = path.parent().ok_or_else(|| std::io::Error::other("no parent folder"))?;
+    std::fs::create_dir_all(dir)?;
+    let n = UNIQUE.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("file");
+    let tmp = dir.join(format!(".{}.{n}.{name}", std::process::id()));
+    std::fs::write(&tmp, text)?;
+    std::fs::rename(&tmp, path).inspect_err(|_| {
+        let _ = std::fs::remove_file(&tmp);
+    })
+}
+
+/// Notes, in `note`, each file's size and modification time: after its checksum was
+/// found (or made) right, so that [`stat_note_holds`] can later vouch for it without
+/// reading it. Best effort: a file that cannot be stat'ed leaves no note.
+pub fn write_stat_note(note: &Path, files: &[&Path]) {
+    let mut text = String::new();
+    for f in files {
+        let Some((len, t)) = file_stat(f) else {
+            return;
+        };
+        text.push_str(&format!("{len} {t}\t{}\n", f.display()));
+    }
+    let _ = write_atomic(note, &text);
+}
+
+/// Whether every file still has the size and modification time `note` records and is
+/// strictly older than the note. The second condition is git's rule against racy
+/// timestamps: a file changed in the same clock tick as the note, with the same size,
+/// would otherwise pass unseen. This is how make and rsync judge a file unchanged.
+pub fn stat_note_holds(note: &Path, files: &[&Path]) -> bool {
+    let (Ok(text), Some((_, note_t))) = (std::fs::read_to_string(note), file_stat(note)) else {
+        return false;
+    };
+    let lines: Vec<&str> = text.lines().collect();
+    lines.len() == files.len()
+        && files.iter().zip(&lines).all(|(f, l)| {
+            file_stat(f).is_some_and(|(len, t)| t < note_t && *l == format!("{len} {t}\t{}", f.display()))
+        })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
