@@ -94,6 +94,19 @@ fn adding_a_subject_recomputes_that_subject_and_the_cross_subject_stages() {
     assert_eq!(computed(&run(&g, &[], 2)), ["all", "load", "per2[s3]", "per[s3]"]);
 }
 
+/// The table files of every cache entry.
+fn arrow_files(cache: &std::path::Path) -> Vec<std::path::PathBuf> {
+    entry_files(cache).into_iter().filter(|p| p.extension().is_some_and(|e| e == "arrow")).collect()
+}
+
+/// Damages a file without changing its size.
+fn flip_middle_byte(path: &std::path::Path) {
+    let mut bytes = std::fs::read(path).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x40;
+    std::fs::write(path, &bytes).unwrap();
+}
+
 #[test]
 fn a_corrupt_or_truncated_entry_is_reported_and_recomputed() {
     let dir = tempfile::tempdir().unwrap();
@@ -101,15 +114,10 @@ fn a_corrupt_or_truncated_entry_is_reported_and_recomputed() {
     let first = run(&g, &[], 2);
     let reference = file_hash(&dir.path().join("out/both.arrow"));
     let cache = dir.path().join(".faceflow/cache");
-    let arrows: Vec<_> =
-        entry_files(&cache).into_iter().filter(|p| p.extension().is_some_and(|e| e == "arrow")).collect();
+    let arrows = arrow_files(&cache);
     assert_eq!(arrows.len(), first.events.len());
     // Flip one byte in one entry, truncate another.
-    let flip = &arrows[0];
-    let mut bytes = std::fs::read(flip).unwrap();
-    let mid = bytes.len() / 2;
-    bytes[mid] ^= 0x40;
-    std::fs::write(flip, &bytes).unwrap();
+    flip_middle_byte(&arrows[0]);
     let cut = &arrows[1];
     let bytes = std::fs::read(cut).unwrap();
     std::fs::write(cut, &bytes[..bytes.len() / 3]).unwrap();
@@ -128,8 +136,8 @@ fn a_corrupt_or_truncated_entry_is_reported_and_recomputed() {
 fn damage_that_keeps_size_and_time_is_caught_when_the_table_is_loaded() {
     // The verified note lets a lookup skip re-hashing files whose size and mtime are
     // unchanged; a byte flipped under the file system (size and mtime kept) is then
-    // found by the checksum of the load, which also drops the note, so the next run
-    // finds the entry corrupt and recomputes it.
+    // found by the checksum of the load, which drops the entry, so a later run
+    // recomputes it.
     let dir = tempfile::tempdir().unwrap();
     let g = write(&dir.path().join("g.toml"), DIAMOND);
     run(&g, &[], 2);
@@ -139,14 +147,10 @@ fn damage_that_keeps_size_and_time_is_caught_when_the_table_is_loaded() {
     std::thread::sleep(std::time::Duration::from_millis(20));
     // A rerun notes every entry as verified (written files are older than the note).
     assert!(run(&g, &[], 2).ok());
-    let arrows: Vec<_> =
-        entry_files(&cache).into_iter().filter(|p| p.extension().is_some_and(|e| e == "arrow")).collect();
+    let arrows = arrow_files(&cache);
     for f in &arrows {
         let t = std::fs::metadata(f).unwrap().modified().unwrap();
-        let mut bytes = std::fs::read(f).unwrap();
-        let mid = bytes.len() / 2;
-        bytes[mid] ^= 0x40;
-        std::fs::write(f, &bytes).unwrap();
+        flip_middle_byte(f);
         std::fs::File::options().write(true).open(f).unwrap().set_modified(t).unwrap();
     }
     // Nothing reads a table: the damage is not seen, nothing is recomputed.

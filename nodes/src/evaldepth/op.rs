@@ -102,19 +102,14 @@ impl Op for EvalDepth {
                 .zip(&p3)
                 .map(|(&i, p)| {
                     let q = gb.point[v[i] as usize * w + u[i] as usize];
-                    let d = (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f64>().sqrt();
-                    d * (1.0 + 1e-9) + 1e-9
+                    (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f64>().sqrt()
                 })
                 .collect();
             let frame_err = |e: EvalError| OpError::new(format!("subject {s} frame {f}: {e}"));
-            let bvh = match &template {
-                Some((ts, t)) if ts == s => t.refit(mesh, &all_faces).map_err(frame_err)?,
-                _ => {
-                    let t = MeshBvh::new(mesh, &all_faces).map_err(frame_err)?;
-                    template = Some((s.clone(), t.clone()));
-                    t
-                }
-            };
+            if template.as_ref().is_none_or(|(ts, _)| ts != s) {
+                template = Some((s.clone(), MeshBvh::new(mesh, &all_faces).map_err(frame_err)?));
+            }
+            let bvh = template.as_ref().expect("set above").1.refit(mesh, &all_faces).map_err(frame_err)?;
             let d = point_distances_within(&bvh, &p3, &bounds);
             let r = summarize(&d, &px, Some(vis), &params).map_err(frame_err)?;
             rows.push((s.clone(), *f, r));

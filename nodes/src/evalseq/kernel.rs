@@ -234,7 +234,7 @@ pub fn evaluate(
                 let e = (0..3).map(|k| (v[i][k] - q[k]).powi(2)).sum::<f64>().sqrt();
                 err.push(e);
                 // q lies on the truth surface, so e bounds the surface distance.
-                surf += bvh.distance_within(v[i], e * (1.0 + 1e-9) + 1e-9);
+                surf += bvh.distance_within(v[i], e);
             }
             err.sort_by(f64::total_cmp);
             let m = idx.len().max(1) as f64;

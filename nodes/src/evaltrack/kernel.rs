@@ -220,8 +220,8 @@ pub fn frame_errors_with(
             let p = tracked[i];
             let drift = norm(sub(p, q));
             // The anchored point lies on the truth surface, so the drift bounds the
-            // surface distance (the slack covers its rounding).
-            (drift, bvh.distance_within(p, drift * (1.0 + 1e-9) + 1e-9))
+            // surface distance.
+            (drift, bvh.distance_within(p, drift))
         })
         .collect();
     let mut drift: Vec<f64> = pairs.iter().map(|p| p.0).collect();

@@ -425,10 +425,14 @@ impl Op for FitInitial {
             }
             let lifted = lift_landmarks(&first.points, &clicks, &lift);
             let mut constraints = Vec::new();
+            let mut cname = Vec::new();
             let mut skipped = Vec::new();
             for ((name, v), r) in names.iter().zip(&lifted) {
                 match r {
-                    Ok(t) => constraints.push((*v, *t)),
+                    Ok(t) => {
+                        constraints.push((*v, *t));
+                        cname.push(name.as_str());
+                    }
                     Err(e) => skipped.push(format!("{name} ({e})")),
                 }
             }
@@ -445,8 +449,6 @@ impl Op for FitInitial {
             let r = fit_initial(verts, &faces, &scan, &constraints, &ip)
                 .map_err(|e| OpError::new(format!("subject {s}, frame {}: {e}", first.frame)))?;
             ctx.progress((meshes.len() + 1) as f64 / scans.len() as f64);
-            let cname: Vec<&str> =
-                names.iter().zip(&lifted).filter(|(_, l)| l.is_ok()).map(|((n, _), _)| n.as_str()).collect();
             for &(i, d) in &r.rejected {
                 skipped.push(format!(
                     "{} ({d:.1} mm from its target after the landmark alignment, over landmark_outlier_mm)",

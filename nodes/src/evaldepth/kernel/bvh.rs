@@ -221,11 +221,12 @@ impl MeshBvh {
         Ok(MeshBvh { tris, ids: self.ids.clone(), nodes })
     }
 
-    /// Distance from `p` to the mesh, given `bound` >= that distance (the distance to
-    /// any point known to lie on the mesh): the search starts from it and so prunes
-    /// most of the tree at once. Exactly [`MeshBvh::distance`]; falls back to the full
-    /// search when nothing is closer than `bound`.
+    /// Distance from `p` to the mesh, given `bound`, the distance from `p` to a point
+    /// known to lie on the mesh (a little slack here covers that point's rounding): the
+    /// search starts from it and so prunes most of the tree at once. Exactly
+    /// [`MeshBvh::distance`]; falls back to the full search when nothing is closer.
     pub fn distance_within(&self, p: V3, bound: f64) -> f64 {
+        let bound = bound * (1.0 + 1e-9) + 1e-9;
         let b2 = bound * bound;
         match self.search(p, b2) {
             Some((_, _, d2)) => d2.sqrt(),

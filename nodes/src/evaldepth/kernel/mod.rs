@@ -96,9 +96,9 @@ pub fn point_distances(bvh: &MeshBvh, points: &[[f64; 3]]) -> Vec<f64> {
         .collect()
 }
 
-/// [`point_distances`] given, per point, an upper bound of its distance (the distance
-/// to a point known to lie on the mesh, such as the surface point the camera ray of
-/// its pixel hits): the same distances, found with far less search.
+/// [`point_distances`] given, per point, its distance to a point known to lie on the
+/// mesh (such as the surface point the camera ray of its pixel hits; see
+/// [`MeshBvh::distance_within`]): the same distances, found with far less search.
 pub fn point_distances_within(bvh: &MeshBvh, points: &[[f64; 3]], bounds: &[f64]) -> Vec<f64> {
     points
         .par_iter()

@@ -50,18 +50,27 @@ fn closest_point_cases() {
     assert!(q.iter().all(|x| x.is_finite()));
 }
 
+/// `n` pseudo-random points in a cube of side `span` around (0, 0, 700).
+fn random_points(seed: u64, n: usize, span: f64) -> Vec<[f64; 3]> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            let mut p = [0.0; 3];
+            for c in p.iter_mut() {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                *c = ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * span;
+            }
+            p[2] += 700.0;
+            p
+        })
+        .collect()
+}
+
 #[test]
 fn bvh_matches_brute_force() {
     let (v, f) = sphere([1.0, -2.0, 700.0], 80.0, 24, 12);
     let bvh = MeshBvh::new(&v, &f).unwrap();
-    let mut s = 12345u64;
-    for _ in 0..300 {
-        let mut p = [0.0; 3];
-        for c in p.iter_mut() {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            *c = ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 240.0;
-        }
-        p[2] += 700.0;
+    for p in random_points(12345, 300, 240.0) {
         let d = bvh.distance(p);
         assert!((d - brute(p, &v, &f)).abs() < 1e-9);
     }
@@ -78,14 +87,7 @@ fn refitted_hierarchy_and_bounded_queries_match_a_fresh_build() {
         .collect();
     let fresh = MeshBvh::new(&w, &f).unwrap();
     let refit = bvh.refit(&w, &f).unwrap();
-    let mut s = 777u64;
-    for _ in 0..300 {
-        let mut p = [0.0; 3];
-        for c in p.iter_mut() {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            *c = ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 260.0;
-        }
-        p[2] += 700.0;
+    for p in random_points(777, 300, 260.0) {
         let d = fresh.distance(p);
         assert!((d - brute(p, &w, &f)).abs() < 1e-9);
         assert_eq!(refit.distance(p).to_bits(), d.to_bits());
