@@ -290,7 +290,7 @@ fn a_generic_model_mesh_of_the_wrong_vertex_count() {
     expect_failure(
         &[("base.parquet", &base), ("pts.csv", pts)],
         &graph,
-        "input `base`: subject generic has 3 vertices, the stencils map onto 6990",
+        "input `base`: subject generic has 3 vertices, the stencils map onto 7342",
     );
 }
 

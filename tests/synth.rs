@@ -35,10 +35,10 @@ fn face_model_tables_have_the_documented_sizes() {
     assert!(r.ok(), "{:?}", r.failures);
     let o = &r.outputs;
     assert_eq!(o.get("model", "coarse").unwrap().num_rows(), 1790);
-    assert_eq!(o.get("model", "fine").unwrap().num_rows(), 6990);
+    assert_eq!(o.get("model", "fine").unwrap().num_rows(), 7342);
     assert_eq!(o.get("model", "features").unwrap().num_rows(), 38);
-    assert_eq!(o.get("model", "regions").unwrap().num_rows(), 1790 + 6990);
-    assert_eq!(o.get("model", "stencils").unwrap().num_rows(), 6990);
+    assert_eq!(o.get("model", "regions").unwrap().num_rows(), 1790 + 7342);
+    assert_eq!(o.get("model", "stencils").unwrap().num_rows(), 7342);
     // The stencils map the coarse nodes onto the fine ones exactly.
     let coarse = faceflow_nodes::io::read_mesh(&o.get("model", "coarse").unwrap(), "coarse").unwrap();
     let fine = faceflow_nodes::io::read_mesh(&o.get("model", "fine").unwrap(), "fine").unwrap();

@@ -18,13 +18,15 @@ impl Op for FaceModelOp {
     fn doc(&self) -> &'static str {
         "The generic face model of the tracker (paper §3): MediaPipe's canonical mesh (468 nodes) with the triangles \
          that close the mouth and the eyes removed, subdivided by the modified butterfly scheme into a coarse level \
-         (1,790 nodes) and a fine level (6,990 nodes); coarse nodes keep their index and position at the fine level. \
+         (1,790 nodes) and a fine level (6,990 nodes), whose mouth, eye and face-oval contours are then refined once \
+         more by the same scheme's boundary rule (7,342 nodes); coarse nodes keep their index and position at the fine \
+         level. \
          14 regions (lips upper and lower, mouth corners, cheeks, jaw, chin, nose, eyes, brows, forehead) with hard ids \
          and smooth soft weights, and 38 named feature points, carried through subdivision. Millimetres, ICT object \
          frame (+x subject's left, +y up, +z toward the viewer). Meshes carry subject `generic`, frame 0."
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn params(&self) -> Vec<ParamDecl> {
         let d = FaceModelParams::default();
@@ -44,7 +46,13 @@ impl Op for FaceModelOp {
                 "fine_subdivisions",
                 ParamTy::Int { min: Some(0), max: Some(2) },
                 d.fine_subdivisions as i64,
-                "further steps to the fine level (1: 6,990 nodes; the paper's fine level has ~8K; 2 gives 27,614)",
+                "further steps to the fine level (1: 6,990 nodes before the boundary refinement; 2 gives 27,614)",
+            ),
+            ParamDecl::new(
+                "fine_boundary_refinements",
+                ParamTy::Int { min: Some(0), max: Some(2) },
+                d.fine_boundary_refinements as i64,
+                "after the fine level's subdivision, split every boundary edge (mouth, eyes, face oval) once more per step with the 4-point rule, interior untouched (1: 7,342 nodes; the paper's fine level has ~8K)",
             ),
             ParamDecl::new(
                 "region_falloff_mm",
@@ -76,6 +84,7 @@ impl Op for FaceModelOp {
         let params = FaceModelParams {
             coarse_subdivisions: ctx.params.usize("coarse_subdivisions")? as u32,
             fine_subdivisions: ctx.params.usize("fine_subdivisions")? as u32,
+            fine_boundary_refinements: ctx.params.usize("fine_boundary_refinements")? as u32,
             region_falloff_mm: ctx.params.f64("region_falloff_mm")?,
             max_offset_ratio: ctx.params.f64("max_offset_ratio")?,
             ..FaceModelParams::default()

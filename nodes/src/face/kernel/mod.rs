@@ -68,6 +68,12 @@ pub struct FaceModelParams {
     pub coarse_subdivisions: u32,
     /// Further subdivision steps from the coarse to the fine level: 1.
     pub fine_subdivisions: u32,
+    /// Boundary refinement steps after the fine level's subdivision: each splits every
+    /// boundary edge (mouth, eyes, face oval) once more with the 4-point rule and bisects
+    /// the triangles along it, leaving the interior as it is: 1 (6,990 -> 7,342 nodes,
+    /// so that the fine level reaches the paper's scale, ~8K, where the lips and eyelids
+    /// need it most; a full third subdivision would give 27,614).
+    pub fine_boundary_refinements: u32,
     /// Falloff (Gaussian sigma, mm of graph distance) of the soft region weights: 8.
     pub region_falloff_mm: f64,
     /// Damping of the butterfly stencils next to sliver triangles: a new vertex may sit at
@@ -84,6 +90,7 @@ impl Default for FaceModelParams {
             translation_mm: [0.0, 5.80, 56.20],
             coarse_subdivisions: 1,
             fine_subdivisions: 1,
+            fine_boundary_refinements: 1,
             region_falloff_mm: 8.0,
             max_offset_ratio: 0.25,
         }
@@ -285,6 +292,7 @@ fn hard_from_weights(w: &[f64], n: usize) -> Vec<u8> {
 fn subdivide_level(
     level: &Level,
     steps: u32,
+    boundary_steps: u32,
     max_offset_ratio: f64,
     loop_sets: &[(String, HashSet<u32>)],
 ) -> Result<(Level, Vec<Subdivision>), FaceError> {
@@ -293,8 +301,12 @@ fn subdivide_level(
     let mut tris = level.triangles.clone();
     let mut w = level.region_weights.clone();
     let mut plan = Vec::new();
-    for _ in 0..steps {
-        let s = Subdivision::plan(&pos, &tris, max_offset_ratio)?;
+    for i in 0..steps + boundary_steps {
+        let s = if i < steps {
+            Subdivision::plan(&pos, &tris, max_offset_ratio)?
+        } else {
+            Subdivision::plan_boundary(&pos, &tris, max_offset_ratio)?
+        };
         pos = s.apply(&pos)?;
         w = s.apply_linear(&w, nr);
         tris = s.triangles.clone();
@@ -322,6 +334,12 @@ pub fn build_face_model(
     }
     if !params.pitch_deg.is_finite() || params.translation_mm.iter().any(|x| !x.is_finite()) {
         return Err(FaceError::Param("pitch_deg and translation_mm must be finite".into()));
+    }
+    if params.fine_boundary_refinements > 2 {
+        return Err(FaceError::Param(format!(
+            "fine_boundary_refinements must be at most 2, got {}",
+            params.fine_boundary_refinements
+        )));
     }
     if params.coarse_subdivisions + params.fine_subdivisions > 3 {
         return Err(FaceError::Param(
@@ -484,7 +502,13 @@ pub fn build_face_model(
         boundary_loops: base_loops,
     };
     let (coarse, coarse_steps) =
-        subdivide_level(&base, params.coarse_subdivisions, params.max_offset_ratio, &loop_sets)?;
-    let (fine, fine_steps) = subdivide_level(&coarse, params.fine_subdivisions, params.max_offset_ratio, &loop_sets)?;
+        subdivide_level(&base, params.coarse_subdivisions, 0, params.max_offset_ratio, &loop_sets)?;
+    let (fine, fine_steps) = subdivide_level(
+        &coarse,
+        params.fine_subdivisions,
+        params.fine_boundary_refinements,
+        params.max_offset_ratio,
+        &loop_sets,
+    )?;
     Ok(FaceModel { params: params.clone(), base, coarse, fine, coarse_steps, fine_steps, feature_points: features })
 }

@@ -2,6 +2,10 @@
 //! Sweldens (SIGGRAPH 1996) inside the mesh, the 4-point rule of Dyn, Levin and Gregory
 //! on boundary edges. Parent vertices keep their index and their position; every edge
 //! gets one new vertex, numbered after the parents in edge order.
+//!
+//! A second kind of step, [`Subdivision::plan_boundary`], splits only the boundary edges
+//! (same 4-point rule) and bisects the triangles along them: adaptive refinement of the
+//! contours (mouth, eyes, face oval) without touching the interior.
 
 use super::topology::Topology;
 use super::FaceError;
@@ -154,6 +158,33 @@ fn stencil_for_edge(top: &Topology, e: usize) -> Result<(Rule, Vec<(u32, f64)>),
     })
 }
 
+/// The new vertex of edge `edge` from the rule stencil `s`, damped towards the edge
+/// midpoint when the stencil moves it, on the rest geometry `positions`, further than
+/// `max_offset_ratio` times the edge length from that midpoint.
+fn damped(positions: &[[f64; 3]], edge: [u32; 2], rule: Rule, s: Vec<(u32, f64)>, max_offset_ratio: f64) -> NewVertex {
+    let s = normalise(s);
+    let [a, b] = edge;
+    let (pa, pb) = (positions[a as usize], positions[b as usize]);
+    let mut p = [0.0; 3];
+    for &(i, w) in &s {
+        for k in 0..3 {
+            p[k] += w * positions[i as usize][k];
+        }
+    }
+    let len = (0..3).map(|k| (pa[k] - pb[k]).powi(2)).sum::<f64>().sqrt();
+    let off = (0..3).map(|k| (p[k] - 0.5 * (pa[k] + pb[k])).powi(2)).sum::<f64>().sqrt();
+    let alpha = if max_offset_ratio > 0.0 && off > max_offset_ratio * len { max_offset_ratio * len / off } else { 1.0 };
+    let stencil = if alpha < 1.0 {
+        let mut d: Vec<(u32, f64)> = s.iter().map(|&(i, w)| (i, alpha * w)).collect();
+        d.push((a, 0.5 * (1.0 - alpha)));
+        d.push((b, 0.5 * (1.0 - alpha)));
+        normalise(d)
+    } else {
+        s
+    };
+    NewVertex { edge, rule, alpha, stencil }
+}
+
 impl Subdivision {
     /// Plans one subdivision step of a mesh with rest positions `positions`. The stencils
     /// depend on the connectivity and, through the damping factor, on the rest geometry;
@@ -169,28 +200,7 @@ impl Subdivision {
         let mut new_vertices = Vec::with_capacity(top.edges.len());
         for e in 0..top.edges.len() {
             let (rule, s) = stencil_for_edge(&top, e)?;
-            let s = normalise(s);
-            let [a, b] = top.edges[e];
-            let (pa, pb) = (positions[a as usize], positions[b as usize]);
-            let mut p = [0.0; 3];
-            for &(i, w) in &s {
-                for k in 0..3 {
-                    p[k] += w * positions[i as usize][k];
-                }
-            }
-            let len = (0..3).map(|k| (pa[k] - pb[k]).powi(2)).sum::<f64>().sqrt();
-            let off = (0..3).map(|k| (p[k] - 0.5 * (pa[k] + pb[k])).powi(2)).sum::<f64>().sqrt();
-            let alpha =
-                if max_offset_ratio > 0.0 && off > max_offset_ratio * len { max_offset_ratio * len / off } else { 1.0 };
-            let stencil = if alpha < 1.0 {
-                let mut d: Vec<(u32, f64)> = s.iter().map(|&(i, w)| (i, alpha * w)).collect();
-                d.push((a, 0.5 * (1.0 - alpha)));
-                d.push((b, 0.5 * (1.0 - alpha)));
-                normalise(d)
-            } else {
-                s
-            };
-            new_vertices.push(NewVertex { edge: top.edges[e], rule, alpha, stencil });
+            new_vertices.push(damped(positions, top.edges[e], rule, s, max_offset_ratio));
         }
         let mid = |a: u32, b: u32| -> u32 { (n_vertices + top.edge(a, b).unwrap_or(0)) as u32 };
         let mut tris = Vec::with_capacity(triangles.len() * 4);
@@ -203,6 +213,84 @@ impl Subdivision {
             tris.push([ab, bc, ca]);
         }
         Ok(Subdivision { n_parent: n_vertices, new_vertices, triangles: tris })
+    }
+
+    /// Plans one boundary refinement step: every boundary edge gets one new vertex by the
+    /// 4-point rule (the butterfly scheme's own boundary rule, damped as in
+    /// [`Subdivision::plan`]); interior edges are not split. A triangle with k boundary
+    /// edges becomes k + 1 triangles: with one, it is bisected from the opposite corner;
+    /// with two, the corner between them is cut off and the rest split along the
+    /// shorter diagonal; with three (an isolated triangle), it is split 1-to-4. The mesh
+    /// stays conforming, parents keep their index and position, and the boundary loops
+    /// double in length; only the triangles along the rim change (their apex gains an
+    /// edge to the new rim vertex). Used to give the mouth, eye and face-oval contours
+    /// of a level twice its interior resolution.
+    pub fn plan_boundary(
+        positions: &[[f64; 3]],
+        triangles: &[[u32; 3]],
+        max_offset_ratio: f64,
+    ) -> Result<Subdivision, FaceError> {
+        let n_vertices = positions.len();
+        let top = Topology::new(n_vertices, triangles)?;
+        let mut new_index = vec![u32::MAX; top.edges.len()];
+        let mut new_vertices = Vec::new();
+        for (e, slot) in new_index.iter_mut().enumerate() {
+            if !top.is_boundary_edge(e) {
+                continue;
+            }
+            let (rule, s) = stencil_for_edge(&top, e)?;
+            *slot = (n_vertices + new_vertices.len()) as u32;
+            new_vertices.push(damped(positions, top.edges[e], rule, s, max_offset_ratio));
+        }
+        let mid = |a: u32, b: u32| -> Option<u32> { top.edge(a, b).map(|e| new_index[e]).filter(|&m| m != u32::MAX) };
+        // Rest positions of parents and new vertices, to choose the shorter diagonal.
+        let mut step = Subdivision { n_parent: n_vertices, new_vertices, triangles: Vec::new() };
+        let rest = step.apply(positions)?;
+        let dist2 = |a: u32, b: u32| -> f64 {
+            let (p, q) = (rest[a as usize], rest[b as usize]);
+            (0..3).map(|k| (p[k] - q[k]).powi(2)).sum()
+        };
+        let mut tris = Vec::with_capacity(triangles.len() + step.new_vertices.len());
+        for t in triangles {
+            let m = [mid(t[0], t[1]), mid(t[1], t[2]), mid(t[2], t[0])];
+            match m.iter().filter(|x| x.is_some()).count() {
+                0 => tris.push(*t),
+                1 => {
+                    // Rotate so that the split edge is t[k] - t[k+1].
+                    let k = m.iter().position(|x| x.is_some()).unwrap_or(0);
+                    let (a, b, c) = (t[k], t[(k + 1) % 3], t[(k + 2) % 3]);
+                    let ab = m[k].unwrap_or(a);
+                    tris.push([a, ab, c]);
+                    tris.push([ab, b, c]);
+                }
+                2 => {
+                    // Rotate so that the unsplit edge is t[k+2] - t[k] and b = t[k+1] is the
+                    // corner between the two split edges.
+                    let k = (m.iter().position(|x| x.is_none()).unwrap_or(0) + 1) % 3;
+                    let (a, b, c) = (t[k], t[(k + 1) % 3], t[(k + 2) % 3]);
+                    let ab = m[k].unwrap_or(a);
+                    let bc = m[(k + 1) % 3].unwrap_or(c);
+                    tris.push([ab, b, bc]);
+                    if dist2(a, bc) <= dist2(c, ab) {
+                        tris.push([a, ab, bc]);
+                        tris.push([a, bc, c]);
+                    } else {
+                        tris.push([a, ab, c]);
+                        tris.push([ab, bc, c]);
+                    }
+                }
+                _ => {
+                    let (a, b, c) = (t[0], t[1], t[2]);
+                    let (ab, bc, ca) = (m[0].unwrap_or(a), m[1].unwrap_or(b), m[2].unwrap_or(c));
+                    tris.push([a, ab, ca]);
+                    tris.push([b, bc, ab]);
+                    tris.push([c, ca, bc]);
+                    tris.push([ab, bc, ca]);
+                }
+            }
+        }
+        step.triangles = tris;
+        Ok(step)
     }
 
     /// Number of vertices of the child level.

@@ -27,8 +27,20 @@ fn sizes_match_the_paper_scale() {
     // One butterfly step: V + E; two steps from the base.
     assert_eq!(m.coarse.n_vertices(), 468 + 1322);
     assert!(m.coarse.n_vertices() >= 1000 && m.coarse.n_vertices() <= 2000);
-    assert_eq!(m.fine.n_vertices(), 1790 + 2 * 1322 + 3 * 852);
-    assert_eq!(m.fine.triangles.len(), 852 * 16);
+    let butterfly2 = 1790 + 2 * 1322 + 3 * 852;
+    assert_eq!(butterfly2, 6990);
+    // Then the boundary refinement: one node and one triangle per boundary edge, and the
+    // base's 88 boundary edges (36 + 20 + 16 + 16) are 4 x 88 after two steps.
+    let boundary_edges = 4 * (36 + 20 + 16 + 16);
+    assert_eq!(m.fine.n_vertices(), butterfly2 + boundary_edges);
+    assert!(m.fine.n_vertices() >= 7000);
+    assert_eq!(m.fine.triangles.len(), 852 * 16 + boundary_edges);
+    // Without it, the fine level is the plain second butterfly step.
+    let (o, r, f) = texts();
+    let plain = FaceModelParams { fine_boundary_refinements: 0, ..FaceModelParams::default() };
+    let p = build_face_model(&o, &r, &f, &plain).unwrap();
+    assert_eq!(p.fine.n_vertices(), butterfly2);
+    assert_eq!(&p.fine.positions[..], &m.fine.positions[..butterfly2]);
 }
 
 #[test]
@@ -73,11 +85,12 @@ fn every_level_is_a_manifold_disc_with_four_holes() {
                 .collect();
             let base_only: Vec<u32> = bl.vertices.iter().copied().filter(|&v| (v as usize) < 468).collect();
             assert!(same_cycle(&base_only, &want), "{name} {}", bl.name);
-            // New boundary vertices alternate with parents: loop length doubles per step.
+            // New boundary vertices alternate with parents: loop length doubles per step
+            // (two butterfly steps and one boundary refinement to the fine level).
             let steps = match name {
                 "base" => 0,
                 "coarse" => 1,
-                _ => 2,
+                _ => 3,
             };
             assert_eq!(bl.vertices.len(), want.len() << steps, "{name} {}", bl.name);
         }
@@ -152,21 +165,57 @@ fn subdivision_keeps_parents_and_new_vertices_follow_their_stencil() {
             assert!((p[k] - q[k]).abs() < 1e-9);
         }
     }
-    // No child triangle folds over its parent.
-    for (par, ch, steps) in [(&m.base, &m.coarse, &m.coarse_steps), (&m.coarse, &m.fine, &m.fine_steps)] {
-        let normal = |p: &[[f64; 3]], t: [u32; 3]| {
-            let (a, b, c) = (p[t[0] as usize], p[t[1] as usize], p[t[2] as usize]);
-            let (u, v) = ([b[0] - a[0], b[1] - a[1], b[2] - a[2]], [c[0] - a[0], c[1] - a[1], c[2] - a[2]]);
-            [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
-        };
-        for (ti, t) in par.triangles.iter().enumerate() {
-            let np = normal(&par.positions, *t);
-            for k in 0..4 {
-                let nc = normal(&ch.positions, steps[0].triangles[4 * ti + k]);
+    // No child triangle folds over its parent: butterfly steps give 4 children per
+    // triangle, the boundary step 1 + (number of split edges).
+    let normal = |p: &[[f64; 3]], t: [u32; 3]| {
+        let (a, b, c) = (p[t[0] as usize], p[t[1] as usize], p[t[2] as usize]);
+        let (u, v) = ([b[0] - a[0], b[1] - a[1], b[2] - a[2]], [c[0] - a[0], c[1] - a[1], c[2] - a[2]]);
+        [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
+    };
+    let mut cur = (m.base.positions.clone(), m.base.triangles.clone());
+    let mut boundary_steps = 0;
+    for s in m.coarse_steps.iter().chain(&m.fine_steps) {
+        let pos = s.apply(&cur.0).unwrap();
+        let top = Topology::new(cur.0.len(), &cur.1).unwrap();
+        let split_edges: HashSet<Option<usize>> =
+            s.new_vertices.iter().map(|nv| top.edge(nv.edge[0], nv.edge[1])).collect();
+        let mut child = 0;
+        for (ti, t) in cur.1.iter().enumerate() {
+            let split = (0..3).filter(|&k| split_edges.contains(&top.edge(t[k], t[(k + 1) % 3]))).count();
+            let n_children = if s.triangles.len() == 4 * cur.1.len() { 4 } else { 1 + split };
+            let np = normal(&cur.0, *t);
+            for k in 0..n_children {
+                let ct = s.triangles[child + k];
+                let nc = normal(&pos, ct);
                 assert!(np[0] * nc[0] + np[1] * nc[1] + np[2] * nc[2] > 0.0, "child {k} of triangle {ti} folds over");
+                // Every child corner is a corner of the parent or a new vertex of one of its edges.
+                for &v in &ct {
+                    let ok = t.contains(&v)
+                        || ((v as usize) >= s.n_parent && {
+                            let e = s.new_vertices[v as usize - s.n_parent].edge;
+                            t.contains(&e[0]) && t.contains(&e[1])
+                        });
+                    assert!(ok, "child {k} of triangle {ti} uses vertex {v} from elsewhere");
+                }
             }
+            child += n_children;
         }
+        assert_eq!(child, s.triangles.len());
+        if s.triangles.len() != 4 * cur.1.len() {
+            boundary_steps += 1;
+            // Only boundary edges were split, by the 4-point rule.
+            assert!(s.new_vertices.iter().all(|nv| nv.rule == Rule::Boundary4Point));
+            for nv in &s.new_vertices {
+                let e = top.edge(nv.edge[0], nv.edge[1]).unwrap();
+                assert!(top.is_boundary_edge(e));
+            }
+            assert_eq!(s.new_vertices.len(), top.boundary_loops.iter().map(|l| l.len()).sum::<usize>());
+        }
+        cur = (pos, s.triangles.clone());
     }
+    assert_eq!(boundary_steps, m.params.fine_boundary_refinements as usize);
+    assert_eq!(cur.0, m.fine.positions);
+    assert_eq!(cur.1, m.fine.triangles);
     // Every rule of the scheme is exercised on this mesh.
     let rules: HashSet<String> = m.coarse_steps[0].new_vertices.iter().map(|v| format!("{:?}", v.rule)).collect();
     for r in ["Boundary4Point", "Regular", "OneSided", "Averaged"] {
@@ -197,6 +246,69 @@ fn subdivision_is_affine_invariant() {
     let mut nan = flat.clone();
     nan[3][1] = f64::NAN;
     assert!(m.fine_from_coarse(&nan).is_err());
+}
+
+#[test]
+fn boundary_refinement_splits_only_the_rim_and_keeps_straight_sides_straight() {
+    // A 6 x 6 grid of unit squares, each cut in two: straight sides, four corners, and a
+    // corner triangle with two boundary edges at (0, 0) and (6, 6).
+    let n = 7;
+    let pos: Vec<[f64; 3]> = (0..n * n).map(|k| [(k % n) as f64, (k / n) as f64, 0.0]).collect();
+    let mut tris = Vec::new();
+    for j in 0..n - 1 {
+        for i in 0..n - 1 {
+            let v = |a: usize, b: usize| ((j + b) * n + i + a) as u32;
+            tris.push([v(0, 0), v(1, 0), v(1, 1)]);
+            tris.push([v(0, 0), v(1, 1), v(0, 1)]);
+        }
+    }
+    let s = Subdivision::plan_boundary(&pos, &tris, 0.25).unwrap();
+    let top = Topology::new(pos.len(), &tris).unwrap();
+    let n_rim = 4 * (n - 1);
+    assert_eq!(s.new_vertices.len(), n_rim);
+    assert_eq!(s.triangles.len(), tris.len() + n_rim);
+    let child = s.apply(&pos).unwrap();
+    assert_eq!(&child[..pos.len()], &pos[..]);
+    for nv in &s.new_vertices {
+        assert_eq!(nv.rule, Rule::Boundary4Point);
+        let e = top.edge(nv.edge[0], nv.edge[1]).unwrap();
+        assert!(top.is_boundary_edge(e));
+    }
+    for (i, nv) in s.new_vertices.iter().enumerate() {
+        let (a, b) = (pos[nv.edge[0] as usize], pos[nv.edge[1] as usize]);
+        let p = child[pos.len() + i];
+        assert_eq!(p[2], 0.0);
+        // Away from the corners the four stencil points are collinear and evenly spaced,
+        // so the 4-point rule gives the exact midpoint.
+        let straight = nv.stencil.iter().all(|&(j, _)| {
+            let q = pos[j as usize];
+            (q[0] == a[0] && a[0] == b[0]) || (q[1] == a[1] && a[1] == b[1])
+        });
+        if straight {
+            assert!((p[0] - 0.5 * (a[0] + b[0])).abs() < 1e-12 && (p[1] - 0.5 * (a[1] + b[1])).abs() < 1e-12);
+        }
+    }
+    // Still a conforming disc with one boundary loop of twice the length, every triangle
+    // the right way up (counter-clockwise in the plane, as the input).
+    let t2 = Topology::new(child.len(), &s.triangles).unwrap();
+    assert_eq!(t2.boundary_loops.len(), 1);
+    assert_eq!(t2.boundary_loops[0].len(), 2 * n_rim);
+    assert_eq!(t2.euler_characteristic(s.triangles.len()), 1);
+    for t in &s.triangles {
+        let (a, b, c) = (child[t[0] as usize], child[t[1] as usize], child[t[2] as usize]);
+        assert!((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]) > 1e-6, "{t:?}");
+    }
+    // Only the triangles along the rim are cut: a vertex none of whose neighbours is on
+    // the rim keeps its neighbourhood, and each vertex of the row next to the rim gains
+    // one edge per rim triangle it is the apex of.
+    let mut checked = 0;
+    for (v, ring) in top.rings.iter().enumerate() {
+        if !top.on_boundary[v] && ring.iter().all(|&w| !top.on_boundary[w as usize]) {
+            assert_eq!(t2.rings[v], *ring);
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, (n - 4) * (n - 4));
 }
 
 #[test]
