@@ -240,6 +240,125 @@ pub fn subject_mesh<'a>(seq: &'a io::MeshSeq, subject: &str, port: &str) -> Resu
         .ok_or_else(|| OpError::new(format!("input `{port}` has no mesh for subject {subject}")))
 }
 
+/// The feature points of the model (`features` input): name -> vertex.
+pub fn read_features(batch: &RecordBatch, n_vertices: usize) -> Result<BTreeMap<String, usize>, OpError> {
+    let fnames = io::str_column(batch, "features", "name")?;
+    let fverts = io::u32_column(batch, "features", "vertex")?;
+    let feature: BTreeMap<String, usize> = fnames.into_iter().zip(fverts.into_iter().map(|v| v as usize)).collect();
+    if let Some((n, v)) = feature.iter().find(|(_, v)| **v >= n_vertices) {
+        return Err(OpError::new(format!(
+            "input `features`: feature point {n} is vertex {v}, beyond the model's {n_vertices} vertices"
+        )));
+    }
+    Ok(feature)
+}
+
+/// The clicked landmarks (`landmarks` input), one entry a row.
+pub struct Clicks {
+    pub subject: Vec<String>,
+    pub name: Vec<String>,
+    pub u: Vec<f64>,
+    pub v: Vec<f64>,
+}
+
+/// Reads a `landmarks` table.
+pub fn read_clicks(batch: &RecordBatch) -> Result<Clicks, OpError> {
+    Ok(Clicks {
+        subject: io::str_column(batch, "landmarks", "subject")?,
+        name: io::str_column(batch, "landmarks", "name")?,
+        u: io::f64_column(batch, "landmarks", "u")?,
+        v: io::f64_column(batch, "landmarks", "v")?,
+    })
+}
+
+/// The kernel parameters of `fit.initial` from its op parameters: the landmark lift,
+/// the initial fit (landmark alignment, ICP, FFD) and the excluded landmark names.
+pub fn initial_params(params: &Params) -> Result<(LiftParams, InitialFitParams, Vec<String>), OpError> {
+    let exclude: Vec<String> = params
+        .get("exclude_landmarks")
+        .and_then(|v| v.as_array())
+        .map(|a| a.iter().filter_map(|x| x.as_str().map(String::from)).collect())
+        .unwrap_or_default();
+    let lift = LiftParams {
+        radius_px: params.f64("landmark_radius_px")?,
+        min_points: params.usize("landmark_min_points")?,
+        max_extrapolation_px: params.f64("landmark_extrapolation_px")?,
+        ..LiftParams::default()
+    };
+    let mut ip = InitialFitParams::default();
+    ip.fit = ffd_params(params, ip.fit)?;
+    ip.icp.max_iterations = params.usize("icp_iterations")?;
+    ip.icp.trim_fraction = params.f64("icp_trim")?;
+    ip.landmark_outlier_mm = params.f64("landmark_outlier_mm")?;
+    Ok((lift, ip, exclude))
+}
+
+/// One subject's landmark constraints on its first frame, as `fit.initial` uses them.
+pub struct SubjectConstraints {
+    /// (model vertex, 3-D target on the decoded points), in the order of the clicks.
+    pub constraints: Vec<(usize, [f64; 3])>,
+    /// The feature point name of each constraint.
+    pub names: Vec<String>,
+    /// Clicks that could not be lifted, each with the reason.
+    pub skipped: Vec<String>,
+}
+
+/// Lifts `subject`'s clicks (minus `exclude`) onto the decoded points of its first
+/// frame; an error when a click names no feature point or fewer than 4 lift.
+pub fn subject_constraints(
+    subject: &str,
+    first: &ScanFrame,
+    clicks: &Clicks,
+    feature: &BTreeMap<String, usize>,
+    exclude: &[String],
+    lift: &LiftParams,
+) -> Result<SubjectConstraints, OpError> {
+    let s = subject;
+    let mut names = Vec::new();
+    let mut uv = Vec::new();
+    let mut unknown = Vec::new();
+    for i in 0..clicks.subject.len() {
+        if clicks.subject[i] != s || exclude.contains(&clicks.name[i]) {
+            continue;
+        }
+        match feature.get(&clicks.name[i]) {
+            Some(&v) => {
+                names.push((clicks.name[i].clone(), v));
+                uv.push([clicks.u[i], clicks.v[i]]);
+            }
+            None => unknown.push(clicks.name[i].clone()),
+        }
+    }
+    if !unknown.is_empty() {
+        return Err(OpError::new(format!(
+            "input `landmarks`: subject {s}: {} not feature points of the model ({})",
+            if unknown.len() == 1 { "is" } else { "are" },
+            unknown.join(", ")
+        )));
+    }
+    let lifted = lift_landmarks(&first.points, &uv, lift);
+    let mut out = SubjectConstraints { constraints: Vec::new(), names: Vec::new(), skipped: Vec::new() };
+    for ((name, v), r) in names.iter().zip(&lifted) {
+        match r {
+            Ok(t) => {
+                out.constraints.push((*v, *t));
+                out.names.push(name.clone());
+            }
+            Err(e) => out.skipped.push(format!("{name} ({e})")),
+        }
+    }
+    if out.constraints.len() < 4 {
+        return Err(OpError::new(format!(
+            "subject {s}: only {} of {} landmarks could be lifted to 3-D on frame {} (at least 4 needed); skipped: {}",
+            out.constraints.len(),
+            names.len(),
+            first.frame,
+            out.skipped.join("; ")
+        )));
+    }
+    Ok(out)
+}
+
 struct FitStats {
     subject: String,
     frame: u32,
@@ -362,89 +481,18 @@ impl Op for FitInitial {
         }
         let faces = io::read_faces(inputs.get("faces")?, "faces", Some(verts.len()))?;
         io::check_manifold(&faces, "faces")?;
-        let feat = inputs.get("features")?;
-        let fnames = io::str_column(feat, "features", "name")?;
-        let fverts = io::u32_column(feat, "features", "vertex")?;
-        let feature: BTreeMap<String, usize> = fnames.into_iter().zip(fverts.into_iter().map(|v| v as usize)).collect();
-        if let Some((n, v)) = feature.iter().find(|(_, v)| **v >= verts.len()) {
-            return Err(OpError::new(format!(
-                "input `features`: feature point {n} is vertex {v}, beyond the model's {} vertices",
-                verts.len()
-            )));
-        }
+        let feature = read_features(inputs.get("features")?, verts.len())?;
         let scans = read_scans(inputs.get("points")?, "points")?;
-        let lm = inputs.get("landmarks")?;
-        let lsubj = io::str_column(lm, "landmarks", "subject")?;
-        let lname = io::str_column(lm, "landmarks", "name")?;
-        let lu = io::f64_column(lm, "landmarks", "u")?;
-        let lv = io::f64_column(lm, "landmarks", "v")?;
-        let exclude: Vec<String> = ctx
-            .params
-            .get("exclude_landmarks")
-            .and_then(|v| v.as_array())
-            .map(|a| a.iter().filter_map(|x| x.as_str().map(String::from)).collect())
-            .unwrap_or_default();
-        let lift = LiftParams {
-            radius_px: ctx.params.f64("landmark_radius_px")?,
-            min_points: ctx.params.usize("landmark_min_points")?,
-            max_extrapolation_px: ctx.params.f64("landmark_extrapolation_px")?,
-            ..LiftParams::default()
-        };
-        let mut ip = InitialFitParams::default();
-        ip.fit = ffd_params(ctx.params, ip.fit)?;
-        ip.icp.max_iterations = ctx.params.usize("icp_iterations")?;
-        ip.icp.trim_fraction = ctx.params.f64("icp_trim")?;
-        ip.landmark_outlier_mm = ctx.params.f64("landmark_outlier_mm")?;
+        let clicks = read_clicks(inputs.get("landmarks")?)?;
+        let (lift, ip, exclude) = initial_params(ctx.params)?;
 
         let mut meshes = Vec::new();
         let mut transforms = Vec::new();
         let mut stats: Vec<FitStats> = Vec::new();
         for (s, frames) in &scans {
             let first = &frames[0];
-            let mut names = Vec::new();
-            let mut clicks = Vec::new();
-            let mut unknown = Vec::new();
-            for i in 0..lsubj.len() {
-                if &lsubj[i] != s || exclude.contains(&lname[i]) {
-                    continue;
-                }
-                match feature.get(&lname[i]) {
-                    Some(&v) => {
-                        names.push((lname[i].clone(), v));
-                        clicks.push([lu[i], lv[i]]);
-                    }
-                    None => unknown.push(lname[i].clone()),
-                }
-            }
-            if !unknown.is_empty() {
-                return Err(OpError::new(format!(
-                    "input `landmarks`: subject {s}: {} not feature points of the model ({})",
-                    if unknown.len() == 1 { "is" } else { "are" },
-                    unknown.join(", ")
-                )));
-            }
-            let lifted = lift_landmarks(&first.points, &clicks, &lift);
-            let mut constraints = Vec::new();
-            let mut cname = Vec::new();
-            let mut skipped = Vec::new();
-            for ((name, v), r) in names.iter().zip(&lifted) {
-                match r {
-                    Ok(t) => {
-                        constraints.push((*v, *t));
-                        cname.push(name.as_str());
-                    }
-                    Err(e) => skipped.push(format!("{name} ({e})")),
-                }
-            }
-            if constraints.len() < 4 {
-                return Err(OpError::new(format!(
-                    "subject {s}: only {} of {} landmarks could be lifted to 3-D on frame {} (at least 4 needed); skipped: {}",
-                    constraints.len(),
-                    names.len(),
-                    first.frame,
-                    skipped.join("; ")
-                )));
-            }
+            let SubjectConstraints { constraints, names: cname, mut skipped } =
+                subject_constraints(s, first, &clicks, &feature, &exclude, &lift)?;
             let scan: Vec<[f64; 3]> = first.points.iter().map(|p| p.xyz).collect();
             let r = fit_initial(verts, &faces, &scan, &constraints, &ip)
                 .map_err(|e| OpError::new(format!("subject {s}, frame {}: {e}", first.frame)))?;
