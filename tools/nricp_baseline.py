@@ -81,7 +81,9 @@ def main():
         source_landmarks=lm_idx,
         target_positions=lm_pos,
         steps=steps,
-        distance_threshold=5.0,
+        # trimesh measures the threshold after scaling the model to its bounding-box
+        # diagonal (Trimesh.scale), so 5 mm is 5 / scale in its units.
+        distance_threshold=5.0 / model.scale,
         use_faces=False,
     )
     dt = time.perf_counter() - t
