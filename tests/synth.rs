@@ -108,3 +108,45 @@ fn bad_subject_specifications_name_the_subject() {
     let r = run(&g, &["truth.subjects=[{ name = \"x\", identity_seed = 1 }, { name = \"x\", identity_seed = 2 }]"], 1);
     assert!(r.failures.iter().any(|f| f.1.contains("subject `x` is listed twice")), "{:?}", r.failures);
 }
+
+const CAPTURE: &str = r#"
+[nodes.scan]
+op = "synth.capture"
+ict = "DATA/ict-face-light"
+mediapipe = "DATA/mediapipe-face"
+frames = 2
+calibration = { fringes = [{ period = 24.0, steps = 3 }, { period = 1200.0, steps = 3 }] }
+subjects = [
+  { name = "s1", identity_seed = 1, styles = ["s1"] },
+  { name = "s2", identity_seed = 2, styles = ["s2"], pose = { seed = 2 } },
+]
+"#;
+
+#[test]
+fn synth_capture_is_bit_identical_with_1_and_2_threads() {
+    let data = std::fs::canonicalize("datasets").unwrap();
+    let text = CAPTURE.replace("DATA", data.to_str().unwrap());
+    let files = |threads: usize| {
+        let dir = tempfile::tempdir().unwrap();
+        let g = write(&dir.path().join("g.toml"), &text);
+        let r = run(&g, &[], threads);
+        assert!(r.ok(), "{:?}", r.failures);
+        let cache = dir.path().join(".faceflow").join("cache");
+        // Every table file of the entry, and the manifest's ports (checksums, rows,
+        // per-subject digests); the manifest's timestamp and timing may differ.
+        let mut out: Vec<(String, String)> = Vec::new();
+        for f in entry_files(&cache) {
+            let name = f.strip_prefix(&cache).unwrap().to_string_lossy().into_owned();
+            if name.ends_with("manifest.json") {
+                let m: serde_json::Value = serde_json::from_slice(&std::fs::read(&f).unwrap()).unwrap();
+                out.push((name, m["ports"].to_string()));
+            } else {
+                out.push((name, file_hash(&f)));
+            }
+        }
+        out
+    };
+    let (one, two) = (files(1), files(2));
+    assert_eq!(one.len(), 10, "{one:?}");
+    assert_eq!(one, two);
+}

@@ -90,6 +90,84 @@ pub fn capture_tables(cap: &Capture) -> (RecordBatch, RecordBatch, RecordBatch) 
     (with_meta(images, &cap.rig), textures, landmarks)
 }
 
+/// The rows of one subject in [`capture_tables_flat`]: its name, its clicked landmarks.
+pub struct FlatSubject<'a> {
+    /// Subject name (the `subject` column).
+    pub name: &'a str,
+    /// Clicked feature points: (name, u, v) in camera pixels.
+    pub landmarks: &'a [(String, f64, f64)],
+}
+
+/// The tables of [`capture_tables`] for a capture whose pixels already lie end to end:
+/// every subject has `images` camera images and `textures` colour images of the rig's
+/// camera size, in `pixels` (subject after subject, image after image, row-major) and
+/// `rgb` (likewise, 3 bytes per pixel). The buffers become the tables' binary columns
+/// without a copy. The same tables, bit for bit, as `capture_tables` of the same images.
+pub fn capture_tables_flat(
+    rig: &Rig,
+    subjects: &[FlatSubject<'_>],
+    images: usize,
+    mut pixels: Vec<u16>,
+    textures: usize,
+    rgb: Vec<u8>,
+) -> Result<(RecordBatch, RecordBatch, RecordBatch), OpError> {
+    let (w, h) = (rig.camera.width, rig.camera.height);
+    let npx = w as usize * h as usize;
+    let n_sub = subjects.len();
+    if pixels.len() != n_sub * images * npx || rgb.len() != n_sub * textures * 3 * npx {
+        return Err(OpError::new(format!(
+            "capture buffers hold {} pixel values and {} texture bytes, expected {} and {} ({n_sub} subjects, \
+             {images} images and {textures} textures each, {w} x {h})",
+            pixels.len(),
+            rgb.len(),
+            n_sub * images * npx,
+            n_sub * textures * 3 * npx
+        )));
+    }
+    // Pixel values are stored little-endian (a no-op on little-endian machines).
+    pixels.iter_mut().for_each(|v| *v = v.to_le());
+    let images_t = io::table(vec![
+        ("subject", io::strings(subjects.iter().flat_map(|s| std::iter::repeat_n(s.name, images)))),
+        ("image", io::u32s((0..n_sub).flat_map(|_| 0..images as u32))),
+        ("width", io::u32s(std::iter::repeat_n(w, n_sub * images))),
+        ("height", io::u32s(std::iter::repeat_n(h, n_sub * images))),
+        ("bit_depth", io::u32s(std::iter::repeat_n(rig.bit_depth, n_sub * images))),
+        ("pixels", flat_binary(arrow_buffer::Buffer::from_vec(pixels), 2 * npx, n_sub * images, "pixels")?),
+    ]);
+    let textures_t = io::table(vec![
+        ("subject", io::strings(subjects.iter().flat_map(|s| std::iter::repeat_n(s.name, textures)))),
+        ("frame", io::u32s((0..n_sub).flat_map(|_| 0..textures as u32))),
+        ("width", io::u32s(std::iter::repeat_n(w, n_sub * textures))),
+        ("height", io::u32s(std::iter::repeat_n(h, n_sub * textures))),
+        ("rgb", flat_binary(arrow_buffer::Buffer::from_vec(rgb), 3 * npx, n_sub * textures, "rgb")?),
+    ]);
+    let lm = || subjects.iter().flat_map(|s| s.landmarks.iter().map(move |l| (s.name, l)));
+    let landmarks = io::table(vec![
+        ("subject", io::strings(lm().map(|(s, _)| s))),
+        ("name", io::strings(lm().map(|(_, l)| l.0.as_str()))),
+        ("u", io::f64s(lm().map(|(_, l)| l.1))),
+        ("v", io::f64s(lm().map(|(_, l)| l.2))),
+    ]);
+    Ok((with_meta(images_t, rig), textures_t, landmarks))
+}
+
+/// A Binary column of `n` values of `size` bytes each, laid end to end in `values`.
+fn flat_binary(values: arrow_buffer::Buffer, size: usize, n: usize, what: &str) -> Result<ArrayRef, OpError> {
+    let too_big = || {
+        OpError::new(format!(
+            "column `{what}`: {n} values of {size} bytes exceed the 2 GiB of one Binary column (fewer frames or subjects per node)"
+        ))
+    };
+    let total = size.checked_mul(n).ok_or_else(too_big)?;
+    if total > i32::MAX as usize {
+        return Err(too_big());
+    }
+    let offsets: Vec<i32> = (0..=n).map(|k| (k * size) as i32).collect();
+    let offsets = arrow_buffer::OffsetBuffer::new(arrow_buffer::ScalarBuffer::from(offsets));
+    let a = BinaryArray::try_new(offsets, values, None).map_err(|e| OpError::new(format!("column `{what}`: {e}")))?;
+    Ok(Arc::new(a))
+}
+
 /// Images of each subject in capture order, from a `capture` table.
 pub fn images_of(batch: &RecordBatch, port: &str) -> Result<BTreeMap<String, Vec<Image16>>, OpError> {
     let s = io::str_column(batch, port, "subject")?;
@@ -300,5 +378,58 @@ impl Op for SaveCapture {
             ]),
         );
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flat_tables_are_the_tables_of_the_same_images() {
+        let mut rig = Rig::default_synthetic();
+        rig.camera.width = 16;
+        rig.camera.height = 8;
+        let npx = 16 * 8;
+        let names = ["s1", "other"];
+        let (n_img, n_tex) = (6, 2);
+        let pixels: Vec<u16> = (0..2 * n_img * npx).map(|i| (i as u16).wrapping_mul(2654) % 4096).collect();
+        let rgb: Vec<u8> = (0..2 * n_tex * 3 * npx).map(|i| (i * 31 % 251) as u8).collect();
+        let lms = [vec![("nose_tip".to_string(), 3.5, 2.25), ("chin".to_string(), 1.0, 7.0)], vec![]];
+        let cap = Capture {
+            rig: rig.clone(),
+            subjects: (0..2)
+                .map(|s| SubjectCapture {
+                    name: names[s].into(),
+                    images: (0..n_img)
+                        .map(|i| Image16 {
+                            width: 16,
+                            height: 8,
+                            bit_depth: rig.bit_depth,
+                            data: pixels[(s * n_img + i) * npx..(s * n_img + i + 1) * npx].to_vec(),
+                        })
+                        .collect(),
+                    textures: (0..n_tex)
+                        .map(|i| RgbImage {
+                            width: 16,
+                            height: 8,
+                            data: rgb[(s * n_tex + i) * 3 * npx..(s * n_tex + i + 1) * 3 * npx].to_vec(),
+                        })
+                        .collect(),
+                    landmarks: lms[s].clone(),
+                })
+                .collect(),
+        };
+        let (c, t, l) = capture_tables(&cap);
+        let flat: Vec<FlatSubject<'_>> =
+            (0..2).map(|s| FlatSubject { name: names[s], landmarks: lms[s].as_slice() }).collect();
+        let (fc, ft, fl) = capture_tables_flat(&rig, &flat, n_img, pixels.clone(), n_tex, rgb.clone()).unwrap();
+        for (a, b) in [(&c, &fc), (&t, &ft), (&l, &fl)] {
+            assert!(a == b);
+            let (x, y) = (faceflow_engine::table::ipc_bytes(a).unwrap(), faceflow_engine::table::ipc_bytes(b).unwrap());
+            assert!(x == y, "IPC bytes differ");
+        }
+        // Buffers of the wrong size are an error, not a panic.
+        assert!(capture_tables_flat(&rig, &flat, n_img, pixels[1..].to_vec(), n_tex, rgb).is_err());
     }
 }

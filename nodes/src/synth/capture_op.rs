@@ -4,11 +4,10 @@
 use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, PortDecl, RunCtx};
 use rayon::prelude::*;
 
-use super::kernel::TruthFrame;
 use super::op::{correspondence_table, subject_params, synth_from_params, truth_frames, truth_ports, truth_tables};
-use crate::capture::kernel::{parse_calibration, write_calibration, Capture, Image16, RgbImage, SubjectCapture};
-use crate::capture::op::{capture_ports, capture_tables};
-use crate::render::kernel::{ImageModel, MeshScene, Renderer};
+use crate::capture::kernel::{parse_calibration, write_calibration};
+use crate::capture::op::{capture_ports, capture_tables_flat, FlatSubject};
+use crate::render::kernel::{GeometryBuffer, ImageModel, MeshScene, Renderer};
 use crate::rig::Rig;
 
 /// Procedural skin albedo per vertex: a smooth pattern of light and darker patches
@@ -28,6 +27,19 @@ pub fn skin_albedo(rest: &[[f64; 3]]) -> (Vec<f32>, Vec<[f32; 3]>) {
 
 /// See [`Op::doc`].
 pub struct SynthCapture;
+
+/// A geometry buffer without pixels, for `Renderer::trace_mesh_into` to size and fill.
+fn empty_buffer() -> GeometryBuffer {
+    GeometryBuffer {
+        width: 0,
+        height: 0,
+        state: Vec::new(),
+        point: Vec::new(),
+        proj_uv: Vec::new(),
+        albedo: Vec::new(),
+        rgb: Vec::new(),
+    }
+}
 
 fn model_from(p: &faceflow_engine::Params) -> Result<ImageModel, OpError> {
     let t = match p.get("image") {
@@ -123,65 +135,96 @@ impl Op for SynthCapture {
         let truth = truth_frames(&synth, &times)?;
         let renderer = Renderer::new(&rig).map_err(|e| OpError::new(format!("calibration: {e}")))?;
         let neutral = synth.ict.neutral_mm();
-        let (albedo, rgb) = skin_albedo(&neutral);
+        let (albedo, rgb_albedo) = skin_albedo(&neutral);
         let faces = &synth.ict.triangles;
         let face_model = crate::face::op::load_model(&p.path("mediapipe")?, &Default::default())?;
         let corr =
             super::kernel::feature_vertices_on_ict(&face_model, &synth.ict).map_err(|e| OpError::new(e.to_string()))?;
         let click = p.f64("click_noise_px")?;
         let with_tex = p.bool("textures")?;
-        let total = truth.len() * n_images;
+        let n_sub = truth.len();
+        let blocks = p.usize("frames")?;
+        let npx = rig.camera.width as usize * rig.camera.height as usize;
+        let total = n_sub * n_images;
+        let too_big =
+            || OpError::new(format!("{n_sub} subjects x {n_images} images of {npx} pixels do not fit in memory"));
+        // Every camera image and texture of every subject goes straight into the buffers
+        // that become the tables' binary columns: subject after subject, image after image.
+        let mut pixels = vec![0u16; total.checked_mul(npx).ok_or_else(too_big)?];
+        let mut rgb = vec![0u8; if with_tex { (n_sub * blocks).checked_mul(3 * npx).ok_or_else(too_big)? } else { 0 }];
+        let mut tex_slots: Vec<Option<&mut [u8]>> = if with_tex {
+            rgb.chunks_mut(3 * npx).map(Some).collect()
+        } else {
+            (0..n_sub * blocks).map(|_| None).collect()
+        };
         let done = std::sync::atomic::AtomicUsize::new(0);
-        let mut subjects = Vec::new();
-        for (si, (name, frames)) in truth.iter().enumerate() {
-            let render = |i: usize, f: &TruthFrame| -> Result<(Image16, Option<RgbImage>), OpError> {
-                let scene = MeshScene { vertices: &f.vertices, faces, albedo: &albedo, rgb: Some(&rgb) };
-                let gb =
-                    renderer.trace_mesh(&scene).map_err(|e| OpError::new(format!("subject {name} image {i}: {e}")))?;
-                let (set, step) = rig.pattern_of_image(i);
-                let key = ((si as u64) << 32) | i as u64;
-                let data = renderer.shade(&gb, set, step, &model, key).map_err(|e| OpError::new(e.to_string()))?;
-                // The texture of a 3-D frame is taken at its block's middle image.
-                let tex = if with_tex && i % per_block == (per_block - 1) / 2 {
-                    let t = renderer.texture(&gb, &model).map_err(|e| OpError::new(e.to_string()))?;
-                    Some(RgbImage { width: rig.camera.width, height: rig.camera.height, data: t })
-                } else {
-                    None
-                };
-                let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-                ctx.progress(n as f64 / total as f64);
-                Ok((
-                    Image16 { width: rig.camera.width, height: rig.camera.height, bit_depth: rig.bit_depth, data },
-                    tex,
-                ))
-            };
-            let rendered: Vec<(Image16, Option<RgbImage>)> =
-                frames.par_iter().enumerate().map(|(i, f)| render(i, f)).collect::<Result<_, _>>()?;
-            let mut images = Vec::with_capacity(rendered.len());
-            let mut textures = Vec::new();
-            for (im, t) in rendered {
-                images.push(im);
-                textures.extend(t);
-            }
-            // Clicked landmarks on image 0: the feature points' ICT vertices, projected, plus click noise.
+        // One task per 3-D frame (pattern block) of any subject, each with its own reused
+        // geometry buffer; the truth tables are built alongside. Every output value
+        // depends only on its image's mesh and noise key, so the thread count and the
+        // order in which tasks run change nothing.
+        let render_all = || -> Result<(), OpError> {
+            pixels.par_chunks_mut(per_block * npx).zip(tex_slots.par_iter_mut()).enumerate().try_for_each_init(
+                empty_buffer,
+                |gb, (b, (px, tex))| -> Result<(), OpError> {
+                    let (si, block) = (b / blocks, b % blocks);
+                    let (name, frames) = &truth[si];
+                    for (j, out) in px.chunks_mut(npx).enumerate() {
+                        let i = block * per_block + j;
+                        let scene =
+                            MeshScene { vertices: &frames[i].vertices, faces, albedo: &albedo, rgb: Some(&rgb_albedo) };
+                        renderer
+                            .trace_mesh_into(&scene, gb)
+                            .map_err(|e| OpError::new(format!("subject {name} image {i}: {e}")))?;
+                        let (set, step) = rig.pattern_of_image(i);
+                        let key = ((si as u64) << 32) | i as u64;
+                        renderer.shade_to(gb, set, step, &model, key, out).map_err(|e| OpError::new(e.to_string()))?;
+                        // The texture of a 3-D frame is taken at its block's middle image.
+                        if j == (per_block - 1) / 2 {
+                            if let Some(t) = tex.as_deref_mut() {
+                                renderer.texture_to(gb, &model, t).map_err(|e| OpError::new(e.to_string()))?;
+                            }
+                        }
+                        let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                        ctx.progress(n as f64 / total as f64);
+                    }
+                    Ok(())
+                },
+            )
+        };
+        let (rendered, mut out) = rayon::join(render_all, || {
+            let mut out = Outputs::new();
+            truth_tables(&synth, &truth, &mut out);
+            out
+        });
+        rendered?;
+        drop(tex_slots);
+        // Clicked landmarks on image 0: the feature points' ICT vertices, projected, plus click noise.
+        let mut landmarks = Vec::with_capacity(n_sub);
+        for (si, (_, frames)) in truth.iter().enumerate() {
             let mut rng = super::kernel::rng::Rng::new(0xC11C_u64 ^ (si as u64) << 8);
-            let mut landmarks = Vec::new();
+            let mut lm = Vec::new();
             for c in &corr {
                 let x = frames[0].vertices[c.vertex as usize];
                 if let Some(uv) = rig.camera.project(x) {
                     let (du, dv) = (rng.normal() * click, rng.normal() * click);
                     let (u, v) = (uv[0] + du, uv[1] + dv);
                     if rig.camera.contains([u, v]) {
-                        landmarks.push((c.name.clone(), u, v));
+                        lm.push((c.name.clone(), u, v));
                     }
                 }
             }
-            subjects.push(SubjectCapture { name: name.clone(), images, textures, landmarks });
+            landmarks.push(lm);
         }
-        let cap = Capture { rig, subjects };
-        let (c, t, l) = capture_tables(&cap);
-        let mut out = Outputs::from([("capture".into(), c), ("textures".into(), t), ("landmarks".into(), l)]);
-        truth_tables(&synth, &truth, &mut out);
+        let flat: Vec<FlatSubject<'_>> = truth
+            .iter()
+            .zip(&landmarks)
+            .map(|((name, _), lm)| FlatSubject { name: name.as_str(), landmarks: lm.as_slice() })
+            .collect();
+        let n_tex = if with_tex { blocks } else { 0 };
+        let (c, t, l) = capture_tables_flat(&rig, &flat, n_images, pixels, n_tex, rgb)?;
+        out.insert("capture".into(), c);
+        out.insert("textures".into(), t);
+        out.insert("landmarks".into(), l);
         out.insert("correspondence".into(), correspondence_table(&corr));
         Ok(out)
     }

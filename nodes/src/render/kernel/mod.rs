@@ -642,6 +642,29 @@ impl Renderer {
         out: &mut Vec<u16>,
     ) -> Result<(), RenderError> {
         self.check(gb, set, step, model)?;
+        out.resize(gb.state.len(), 0);
+        self.shade_to(gb, set, step, model, image_key, out)
+    }
+
+    /// As [`Renderer::shade`], writing into `out`, which must hold exactly one value per
+    /// pixel (e.g. one image's part of a whole capture's pixel buffer).
+    pub fn shade_to(
+        &self,
+        gb: &GeometryBuffer,
+        set: usize,
+        step: u32,
+        model: &ImageModel,
+        image_key: u64,
+        out: &mut [u16],
+    ) -> Result<(), RenderError> {
+        self.check(gb, set, step, model)?;
+        if out.len() != gb.state.len() {
+            return Err(RenderError::BadModel(format!(
+                "output image has {} values, the geometry buffer {} pixels",
+                out.len(),
+                gb.state.len()
+            )));
+        }
         let fs = self.rig.full_scale();
         let fringe = &self.rig.fringes[set];
         let key = noise::mix(model.seed ^ noise::mix(image_key.wrapping_add(0x5851_f42d)));
@@ -654,7 +677,6 @@ impl Renderer {
         let read2 = (model.read_noise * fs).powi(2);
         // Background pixels all have intensity `model.background`: one square root.
         let sigma_bg = (model.background.max(0.0) * shot + read2).sqrt();
-        out.resize(gb.state.len(), 0);
         out.par_chunks_mut(w).enumerate().for_each(|(row, o)| {
             // The row's standard normal deviates in batches (`noise::gauss_into`, bit
             // for bit `noise::gauss(key, i)`).
@@ -692,26 +714,44 @@ impl Renderer {
     /// white lit surface is 255: value = rgb * (A^gamma + ambient) / (A^gamma + ambient)
     /// when lit, rgb * ambient / (A^gamma + ambient) when unlit. Noise-free.
     pub fn texture(&self, gb: &GeometryBuffer, model: &ImageModel) -> Result<Vec<u8>, RenderError> {
+        let mut out = vec![0u8; 3 * gb.state.len()];
+        self.texture_to(gb, model, &mut out)?;
+        Ok(out)
+    }
+
+    /// As [`Renderer::texture`], writing into `out`, which must hold exactly 3 bytes
+    /// per pixel (e.g. one frame's part of a whole capture's texture buffer).
+    pub fn texture_to(&self, gb: &GeometryBuffer, model: &ImageModel, out: &mut [u8]) -> Result<(), RenderError> {
         model.validate()?;
         self.check_buffer(gb)?;
+        if out.len() != 3 * gb.state.len() {
+            return Err(RenderError::BadModel(format!(
+                "output texture has {} bytes, the geometry buffer {} pixels (3 bytes each)",
+                out.len(),
+                gb.state.len()
+            )));
+        }
         let lit = model.offset.clamp(0.0, 1.0).powf(model.gamma);
         let norm = (lit + model.ambient).max(1e-12);
-        let out: Vec<u8> = (0..gb.state.len())
-            .into_par_iter()
-            .flat_map_iter(|i| {
+        let bg = [(model.background / norm * 255.0).round().clamp(0.0, 255.0) as u8; 3];
+        let unlit = model.ambient / norm;
+        let w = gb.width as usize;
+        out.par_chunks_mut(3 * w.max(1)).enumerate().for_each(|(row, o)| {
+            for (x, px) in o.chunks_exact_mut(3).enumerate() {
+                let i = row * w + x;
                 let f = match gb.state[i] {
                     PixelState::Background => None,
-                    PixelState::Unlit => Some(model.ambient / norm),
+                    PixelState::Unlit => Some(unlit),
                     PixelState::Lit => Some(1.0),
                 };
                 let c = match f {
-                    None => [(model.background / norm * 255.0).round().clamp(0.0, 255.0) as u8; 3],
+                    None => bg,
                     Some(f) => gb.rgb[i].map(|c| (c as f64 * f * 255.0).round().clamp(0.0, 255.0) as u8),
                 };
-                c.into_iter()
-            })
-            .collect();
-        Ok(out)
+                px.copy_from_slice(&c);
+            }
+        });
+        Ok(())
     }
 
     fn check_buffer(&self, gb: &GeometryBuffer) -> Result<(), RenderError> {

@@ -264,3 +264,41 @@ fn bad_inputs_are_reported() {
     bad.camera.fx = 0.0;
     assert!(matches!(Renderer::new(&bad), Err(RenderError::BadRig(_))));
 }
+
+#[test]
+fn reused_buffers_give_the_fresh_results() {
+    // Rendering a sequence into one reused geometry buffer and into slices of a larger
+    // image buffer gives, bit for bit, what fresh allocations give.
+    let rig = Rig::default_synthetic();
+    let r = Renderer::new(&rig).unwrap();
+    let m = ImageModel::default();
+    let mut gb = GeometryBuffer {
+        width: 0,
+        height: 0,
+        state: Vec::new(),
+        point: Vec::new(),
+        proj_uv: Vec::new(),
+        albedo: Vec::new(),
+        rgb: Vec::new(),
+    };
+    let n = (rig.camera.width * rig.camera.height) as usize;
+    let mut images = vec![0u16; 3 * n];
+    let mut tex = vec![0u8; 3 * n];
+    for (k, z) in [650.0, 700.0, 760.0].into_iter().enumerate() {
+        let (v, f) = uv_sphere([10.0 * k as f64, -5.0, z], 70.0, 24, 48);
+        let albedo: Vec<f32> = (0..v.len()).map(|i| 0.4 + 0.3 * (i % 7) as f32 / 7.0).collect();
+        let rgb: Vec<[f32; 3]> = albedo.iter().map(|&a| [a, 0.8 * a, 0.6 * a]).collect();
+        let scene = MeshScene { vertices: &v, faces: &f, albedo: &albedo, rgb: Some(&rgb) };
+        let fresh = r.trace_mesh(&scene).unwrap();
+        r.trace_mesh_into(&scene, &mut gb).unwrap();
+        assert!(gb == fresh, "sphere {k}: reused geometry buffer differs");
+        r.shade_to(&gb, 0, k as u32, &m, 7 + k as u64, &mut images[k * n..(k + 1) * n]).unwrap();
+        assert!(images[k * n..(k + 1) * n] == r.shade(&fresh, 0, k as u32, &m, 7 + k as u64).unwrap()[..]);
+        if k == 1 {
+            r.texture_to(&gb, &m, &mut tex).unwrap();
+            assert!(tex == r.texture(&fresh, &m).unwrap());
+        }
+    }
+    assert!(matches!(r.shade_to(&gb, 0, 0, &m, 0, &mut images[..n - 1]), Err(RenderError::BadModel(_))));
+    assert!(matches!(r.texture_to(&gb, &m, &mut tex[..5]), Err(RenderError::BadModel(_))));
+}
