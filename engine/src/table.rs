@@ -281,10 +281,16 @@ pub fn subject_column(batch: &RecordBatch) -> Option<&StringArray> {
 /// Distinct subjects of a table, sorted.
 pub fn subjects(batch: &RecordBatch) -> Option<Vec<String>> {
     let col = subject_column(batch)?;
-    let mut s: Vec<String> = (0..col.len()).filter(|&i| col.is_valid(i)).map(|i| col.value(i).to_string()).collect();
-    s.sort();
-    s.dedup();
-    Some(s)
+    // Rows come in long runs of one subject: look each run up once, copy each name once.
+    let mut seen = std::collections::BTreeSet::new();
+    let mut last = None;
+    for v in col.iter().flatten() {
+        if last != Some(v) {
+            seen.insert(v);
+            last = Some(v);
+        }
+    }
+    Some(seen.into_iter().map(str::to_string).collect())
 }
 
 /// The rows of one subject.
@@ -314,4 +320,23 @@ pub fn partition_digests(batch: &RecordBatch) -> Result<Option<BTreeMap<String, 
 /// An empty table with a schema.
 pub fn empty(schema: &Schema) -> RecordBatch {
     RecordBatch::new_empty(Arc::new(schema.clone()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn subjects_are_the_sorted_distinct_names() {
+        let names = ["s2", "s2", "s10", "a", "s2", "", "a", "s10", "s10"];
+        let mut col: Vec<Option<&str>> = names.iter().map(|s| Some(*s)).collect();
+        col.insert(3, None);
+        let b = RecordBatch::try_from_iter([(PARTITION_COLUMN, Arc::new(StringArray::from(col)) as _)]).unwrap();
+        let mut want: Vec<String> = names.iter().map(|s| s.to_string()).collect();
+        want.sort();
+        want.dedup();
+        assert_eq!(subjects(&b), Some(want));
+        let none = RecordBatch::try_from_iter([("other", Arc::new(StringArray::from(vec!["x"])) as _)]).unwrap();
+        assert_eq!(subjects(&none), None);
+    }
 }
