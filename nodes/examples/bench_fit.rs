@@ -3,9 +3,10 @@
 //!
 //! Usage: `cargo run --release -p faceflow-nodes --example bench_fit [model_side] [scan_side] [threads] [preset]`
 //! (defaults 90 275 2, i.e. 8100 vertices and about 75K scan points); a 4th argument
-//! runs only that preset (0 default, 1 tracking).
+//! runs only that preset (0 default, 1 tracking); a word `kdtree` or `grid` anywhere
+//! picks the scan distance index (default: the k-d tree).
 
-use faceflow_nodes::register::kernel::distance::{ScanDistance, ScanDistanceParams};
+use faceflow_nodes::register::kernel::distance::{DistanceMethod, ScanDistance, ScanDistanceParams};
 use faceflow_nodes::register::kernel::fit::{fit, synthetic, FitParams};
 use std::time::Instant;
 
@@ -22,6 +23,7 @@ fn main() {
     let side = *args.first().unwrap_or(&90);
     let scan_side = *args.get(1).unwrap_or(&275);
     let threads = *args.get(2).unwrap_or(&2);
+    let method = std::env::args().skip(1).find_map(|a| DistanceMethod::from_name(&a)).unwrap_or(DistanceMethod::KdTree);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
     let model = synthetic::model(side, side);
     let spec = synthetic::ScanSpec { n: scan_side, ..Default::default() };
@@ -41,11 +43,20 @@ fn main() {
     );
     let (m0, p0, _) = surface_error(&truth, &model.vertices);
     println!("before: mean surface error {m0:.3} mm, p99 {p0:.3} mm");
-    let presets = [("default (3 levels)", FitParams::default()), ("tracking (2 levels)", FitParams::tracking())];
+    let with =
+        |p: FitParams| FitParams { distance: ScanDistanceParams { method: method.clone(), ..p.distance.clone() }, ..p };
+    let presets =
+        [("default (3 levels)", with(FitParams::default())), ("tracking (2 levels)", with(FitParams::tracking()))];
+    println!("distance index {method:?}");
     pool.install(|| {
         let t = Instant::now();
-        let sd = ScanDistance::build(&scan, &FitParams::default().distance).unwrap();
-        println!("scan distance build alone: {:.3} s ({} kept)", t.elapsed().as_secs_f64(), sd.num_kept());
+        let sd = ScanDistance::build(&scan, &presets[0].1.distance).unwrap();
+        println!(
+            "scan distance build alone: {:.3} s ({} kept, grid {:?})",
+            t.elapsed().as_secs_f64(),
+            sd.num_kept(),
+            sd.grid_stats()
+        );
         let only: Option<usize> = args.get(3).copied();
         for (pi, (name, params)) in presets.iter().enumerate() {
             if only.is_some_and(|o| o != pi) {

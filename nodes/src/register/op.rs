@@ -6,7 +6,7 @@ use std::sync::Arc;
 use arrow_array::{ArrayRef, RecordBatch};
 use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Params, Partition, PortDecl, RunCtx};
 
-use super::kernel::distance::RobustLoss;
+use super::kernel::distance::{DistanceMethod, RobustLoss, ScanDistanceParams};
 use super::kernel::fit::{fit_initial, FitParams, InitialFitParams, LatticeStart};
 use super::kernel::landmarks::{lift_landmarks, LiftParams, PixelPoint};
 use super::kernel::rigid::Similarity;
@@ -87,6 +87,12 @@ pub fn ffd_param_decls(levels: i64, max_iterations: i64) -> Vec<ParamDecl> {
             64,
             "at most this many surface samples per lattice cell and level (weighted to stand for the rest)",
         ),
+        ParamDecl::new(
+            "distance",
+            ParamTy::Choice(DistanceMethod::NAMES.to_vec()),
+            "kdtree",
+            "index behind the scan distance function's nearest-point queries: `kdtree`, or `grid` (a narrow-band voxel grid of candidate lists in front of the tree, 1 mm cells, 2 mm band); both give the same answers bit for bit, the k-d tree alone is faster for one fit (ARCHITECTURE.md has the figures)",
+        ),
     ]
 }
 
@@ -109,7 +115,11 @@ pub fn ffd_params(p: &Params, base: FitParams) -> Result<FitParams, OpError> {
         return Err(OpError::new("parameter `clone_offsets_mm` needs at least one offset"));
     }
     let huber = p.f64("huber_mm")?;
+    let method = DistanceMethod::from_name(p.str("distance")?)
+        .ok_or_else(|| OpError::new(format!("parameter `distance` must be one of {:?}", DistanceMethod::NAMES)))?;
+    let distance = ScanDistanceParams { method, ..base.distance.clone() };
     Ok(FitParams {
+        distance,
         lattice: LatticeStart::CellSize(p.f64("cell_mm")?),
         levels: p.usize("levels")?,
         min_cell_size: [min_cell[0], min_cell[1], min_cell[2]],

@@ -26,8 +26,10 @@ pub struct KdTree {
     axis: Vec<u8>,
 }
 
+/// Squared Euclidean distance, summed x, y, z in that order (the metric of
+/// every query; [`super::grid`] uses it too, so that both give the same bits).
 #[inline(always)]
-fn dist2(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+pub(crate) fn dist2(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     let dx = a[0] - b[0];
     let dy = a[1] - b[1];
     let dz = a[2] - b[2];
@@ -253,6 +255,95 @@ impl KdTree {
     }
 }
 
+impl KdTree {
+    /// Every point that can be the nearest point of some query in the box
+    /// `[c - h, c + h]`: with `R^2` the smallest, over the points, squared
+    /// distance from a point to the farthest corner of the box (every query
+    /// in the box has a point within `R`), the points whose squared distance
+    /// to the box is at most `R^2 (1 + slack)`, appended to `out` as tree
+    /// positions in tree order. The answer is exact for any `slack >= 0`
+    /// (a superset of the needed points); a small positive `slack` covers
+    /// the rounding of the caller's later distance comparisons. Removed
+    /// points are never returned. Returns `R^2` (infinite for an empty tree).
+    /// `found` is scratch space (cleared).
+    pub fn box_candidates(
+        &self,
+        c: &[f64; 3],
+        h: &[f64; 3],
+        slack: f64,
+        found: &mut Vec<(u32, f64)>,
+        out: &mut Vec<u32>,
+    ) -> f64 {
+        let first = out.len();
+        let mut r2 = f64::INFINITY;
+        let mut bound = f64::INFINITY;
+        found.clear();
+        self.search_box(c, h, |i| {
+            let p = &self.pts[i];
+            let mut lo2 = 0.0;
+            let mut hi2 = 0.0;
+            for a in 0..3 {
+                let e = (p[a] - c[a]).abs();
+                let l = (e - h[a]).max(0.0);
+                let u = e + h[a];
+                lo2 += l * l;
+                hi2 += u * u;
+            }
+            if hi2 < r2 {
+                r2 = hi2;
+                bound = r2 * (1.0 + slack);
+            }
+            if lo2 <= bound && lo2 < f64::INFINITY {
+                found.push((i as u32, lo2));
+            }
+            bound
+        });
+        out.extend(found.iter().filter(|f| f.1 <= bound).map(|f| f.0));
+        out[first..].sort_unstable();
+        r2
+    }
+
+    /// Depth-first search, near child first (by the box centre), of every
+    /// leaf whose cell lies within the current bound of the box `[c - h, c +
+    /// h]` (squared distance from box to cell, a lower bound of the squared
+    /// distance from the box to every point of the cell). `visit(position)`
+    /// is called for every point of such a leaf and returns the bound.
+    fn search_box(&self, c: &[f64; 3], h: &[f64; 3], mut visit: impl FnMut(usize) -> f64) {
+        let mut stack: Vec<Frame> = Vec::with_capacity(64);
+        let mut bound = f64::INFINITY;
+        let (mut node, mut lo, mut hi, mut off) = (0usize, 0usize, self.pts.len(), [0.0f64; 3]);
+        loop {
+            while hi - lo > LEAF {
+                let mid = lo + (hi - lo) / 2;
+                let ax = self.axis[node] as usize;
+                let diff = c[ax] - self.split[node];
+                let (near, far) = if diff < 0.0 {
+                    ((2 * node + 1, lo, mid), (2 * node + 2, mid, hi))
+                } else {
+                    ((2 * node + 2, mid, hi), (2 * node + 1, lo, mid))
+                };
+                let mut far_off = off;
+                far_off[ax] = (diff.abs() - h[ax]).max(0.0);
+                let b = cell_dist2(&far_off);
+                if b <= bound {
+                    stack.push((far.0 as u32, far.1 as u32, far.2 as u32, far_off, b));
+                }
+                (node, lo, hi) = near;
+            }
+            for i in lo..hi {
+                bound = visit(i);
+            }
+            loop {
+                let Some(e) = stack.pop() else { return };
+                if e.4 <= bound {
+                    (node, lo, hi, off) = (e.0 as usize, e.1 as usize, e.2 as usize, e.3);
+                    break;
+                }
+            }
+        }
+    }
+}
+
 /// A pending cell of the search: node, point range, per-axis offsets from
 /// the query, squared distance.
 type Frame = (u32, u32, u32, [f64; 3], f64);
@@ -407,6 +498,51 @@ mod tests {
         assert_eq!(got, want[..6].to_vec());
         let (pos, _) = t.nearest(&q).unwrap();
         assert_eq!(t.ids()[pos], want[0].1);
+    }
+
+    #[test]
+    fn box_candidates_hold_every_nearest_point_of_the_box() {
+        let pts = cloud(2000, 5);
+        let mut t = KdTree::new(&pts);
+        // Remove a few points: they must never come back.
+        t.remove([3usize, 10, 400]);
+        let removed: Vec<u32> = [3usize, 10, 400].iter().map(|&p| t.ids()[p]).collect();
+        let live: Vec<(usize, [f64; 3])> =
+            t.points().iter().copied().enumerate().filter(|(_, p)| p[0].is_finite()).collect();
+        let mut s = 17u64;
+        let mut r = move || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 11) as f64) / ((1u64 << 53) as f64)
+        };
+        let (mut scratch, mut out) = (Vec::new(), Vec::new());
+        for _ in 0..40 {
+            let c = [100.0 * r() - 50.0, 80.0 * r(), 700.0 + 10.0 * r() + 6.0 * r() - 3.0];
+            let h = [0.5 + 3.0 * r(), 0.5 + 3.0 * r(), 0.5 + 3.0 * r()];
+            out.clear();
+            let r2 = t.box_candidates(&c, &h, 0.0, &mut scratch, &mut out);
+            assert!(out.windows(2).all(|w| w[0] < w[1]), "tree order");
+            assert!(out.iter().all(|&p| !removed.contains(&t.ids()[p as usize])));
+            // R^2 and the list by brute force.
+            let bounds = |p: &[f64; 3]| {
+                let (mut l, mut u) = (0.0f64, 0.0f64);
+                for a in 0..3 {
+                    let e = (p[a] - c[a]).abs();
+                    l += (e - h[a]).max(0.0).powi(2);
+                    u += (e + h[a]).powi(2);
+                }
+                (l, u)
+            };
+            let want_r2 = live.iter().map(|(_, p)| bounds(p).1).fold(f64::INFINITY, f64::min);
+            assert!((r2 - want_r2).abs() <= 1e-9 * want_r2);
+            let want: Vec<u32> = live.iter().filter(|(_, p)| bounds(p).0 <= r2).map(|(i, _)| *i as u32).collect();
+            assert_eq!(out, want);
+            // Every query in the box has its nearest point in the list.
+            for _ in 0..20 {
+                let q = [0, 1, 2].map(|a| c[a] + h[a] * (2.0 * r() - 1.0));
+                let (pos, _) = t.nearest(&q).unwrap();
+                assert!(out.contains(&(pos as u32)));
+            }
+        }
     }
 
     #[test]

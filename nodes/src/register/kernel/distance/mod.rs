@@ -3,7 +3,9 @@
 //! A structured-light scan is a point cloud with noise, holes and stray
 //! points. We embed it implicitly, as in Huang, Paragios and Metaxas (MICCAI
 //! 2003), by a distance function; here the distance is evaluated on demand
-//! with a static k-d tree ([`kdtree`]) instead of being stored on a volumetric grid:
+//! with a static k-d tree ([`kdtree`]), optionally accelerated by a narrow-band
+//! voxel grid of candidate lists ([`grid`], [`DistanceMethod::Grid`]) that gives
+//! the same answers bit for bit:
 //!
 //! One k-nearest-neighbour pass over the whole scan feeds the first two steps.
 //!
@@ -29,12 +31,20 @@
 //! `max_tangential_factor` neighbourhood radii from `p`, which happens beyond
 //! the rim of the scan and across holes; and `at_boundary` when `p` is a rim
 //! point. Registration drops both kinds of matches.
+//!
+//! Which index answers the nearest-point queries ([`DistanceMethod`]) does not
+//! change any answer: the grid stores, per cell of a narrow band around the
+//! kept points, every point that can be nearest to a query in the cell, and
+//! falls back to the tree elsewhere (see [`grid`]). It only trades build time
+//! for query time; ARCHITECTURE.md records which is faster for one fit.
 
 use nalgebra::Vector3;
 use rayon::prelude::*;
 use std::fmt;
 
+pub mod grid;
 pub mod kdtree;
+pub use grid::{GridParams, GridStats};
 pub use kdtree::KdTree;
 
 /// Errors of the distance-function kernels.
@@ -83,6 +93,35 @@ pub struct ScanDistanceParams {
     /// A query whose tangential offset from its nearest point exceeds this
     /// many neighbourhood radii is off the surface. Default 1.5.
     pub max_tangential_factor: f64,
+    /// Which index answers the nearest-point queries. Default the k-d tree
+    /// alone (faster for one fit, see [`DistanceMethod`]). The answers are
+    /// the same either way.
+    pub method: DistanceMethod,
+}
+
+/// The index behind the nearest-point queries; both give identical answers.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum DistanceMethod {
+    /// The k-d tree alone.
+    #[default]
+    KdTree,
+    /// A narrow-band grid of candidate lists in front of the tree (the tree
+    /// answers outside the band).
+    Grid(GridParams),
+}
+
+impl DistanceMethod {
+    /// Parses `"kdtree"` or `"grid"` (the grid with default parameters).
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "kdtree" => Some(DistanceMethod::KdTree),
+            "grid" => Some(DistanceMethod::Grid(GridParams::default())),
+            _ => None,
+        }
+    }
+
+    /// The names [`from_name`](Self::from_name) accepts.
+    pub const NAMES: [&'static str; 2] = ["kdtree", "grid"];
 }
 
 impl Default for ScanDistanceParams {
@@ -93,6 +132,7 @@ impl Default for ScanDistanceParams {
             outlier_factor: 3.0,
             boundary_ratio: 0.25,
             max_tangential_factor: 1.5,
+            method: DistanceMethod::KdTree,
         }
     }
 }
@@ -164,6 +204,8 @@ pub struct ScanDistance {
     /// Tree positions of the kept points in increasing scan index.
     by_original: Vec<u32>,
     max_tangential_factor: f64,
+    /// The narrow-band grid, when asked for.
+    grid: Option<grid::Grid>,
 }
 
 impl std::fmt::Debug for ScanDistance {
@@ -204,6 +246,9 @@ impl ScanDistance {
         positive("outlier_factor", params.outlier_factor)?;
         positive("boundary_ratio", params.boundary_ratio)?;
         positive("max_tangential_factor", params.max_tangential_factor)?;
+        if let DistanceMethod::Grid(gp) = &params.method {
+            gp.validate()?;
+        }
         if let Some(i) = scan.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
             return Err(DistanceError::NonFinite { index: i });
         }
@@ -329,12 +374,27 @@ impl ScanDistance {
             .collect();
         let mut by_original: Vec<u32> = (0..n as u32).filter(|&p| keep[p as usize]).collect();
         by_original.sort_unstable_by_key(|&pos| tree.ids()[pos as usize]);
-        Ok(Self { tree, planes, by_original, max_tangential_factor: params.max_tangential_factor })
+        let grid = match &params.method {
+            DistanceMethod::KdTree => None,
+            DistanceMethod::Grid(gp) => Some(grid::Grid::build(&tree, gp)?),
+        };
+        Ok(Self { tree, planes, by_original, max_tangential_factor: params.max_tangential_factor, grid })
     }
 
     /// Number of points kept after outlier removal.
     pub fn num_kept(&self) -> usize {
         self.by_original.len()
+    }
+
+    /// Size of the narrow-band grid, if one was built.
+    pub fn grid_stats(&self) -> Option<GridStats> {
+        self.grid.as_ref().map(|g| g.stats())
+    }
+
+    /// Whether the narrow-band grid (if any) answers a query at `q` without
+    /// the tree.
+    pub fn grid_covers(&self, q: &Vector3<f64>) -> bool {
+        self.grid.as_ref().is_some_and(|g| g.covers(&[q[0], q[1], q[2]]))
     }
 
     /// Number of kept points flagged as rim points.
@@ -354,7 +414,10 @@ impl ScanDistance {
     /// Evaluates the distance function at `q`.
     pub fn query(&self, q: &Vector3<f64>) -> ScanMatch {
         let qa = [q[0], q[1], q[2]];
-        let (i, d2) = self.tree.nearest(&qa).expect("a distance function keeps points");
+        let (i, d2) = match self.grid.as_ref().and_then(|g| g.nearest(&self.tree, &qa)) {
+            Some(hit) => hit,
+            None => self.tree.nearest(&qa).expect("a distance function keeps points"),
+        };
         let pl = &self.planes[i];
         let n = to_v(&pl.n);
         let c = to_v(&pl.c);

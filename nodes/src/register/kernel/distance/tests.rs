@@ -97,3 +97,210 @@ fn robust_weights_are_the_loss_derivative() {
     }
     assert!(RobustLoss::Huber { k: -1.0 }.validate().is_err());
 }
+
+// ---- narrow-band grid (`grid`) ----
+
+fn grid_params(cell: f64, band: f64) -> ScanDistanceParams {
+    ScanDistanceParams {
+        method: DistanceMethod::Grid(GridParams { cell, band, max_candidates: 96 }),
+        ..ScanDistanceParams::default()
+    }
+}
+
+/// Asserts that the grid answers exactly as the tree at every query, and
+/// returns how many queries the grid answered itself.
+fn assert_same(tree: &ScanDistance, grid: &ScanDistance, qs: &[Vector3<f64>]) -> usize {
+    let mut covered = 0;
+    for q in qs {
+        let (a, b) = (tree.query(q), grid.query(q));
+        assert_eq!(a, b, "query {q:?}");
+        covered += grid.grid_covers(q) as usize;
+    }
+    covered
+}
+
+/// A deterministic uniform sequence in [0, 1).
+fn uniforms(seed: u64) -> impl FnMut() -> f64 {
+    let mut s = seed;
+    move || {
+        s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((s >> 11) as f64) / ((1u64 << 53) as f64)
+    }
+}
+
+#[test]
+fn grid_answers_equal_the_tree_on_a_face_scan() {
+    use crate::register::kernel::fit::synthetic;
+    // Noise, a 12 mm hole and 2 % stray points.
+    let scan = synthetic::scan(&synthetic::ScanSpec { n: 90, ..Default::default() });
+    let tree = ScanDistance::build(&scan, &ScanDistanceParams::default()).unwrap();
+    for (cell, band) in [(1.0, 2.0), (2.0, 0.0), (0.7, 3.0)] {
+        let grid = ScanDistance::build(&scan, &grid_params(cell, band)).unwrap();
+        assert_eq!(grid.num_kept(), tree.num_kept());
+        assert!(grid.kept().eq(tree.kept()));
+        let mut u = uniforms(7);
+        let mut qs = Vec::new();
+        for _ in 0..4000 {
+            let (x, y) = (170.0 * u() - 85.0, 210.0 * u() - 105.0);
+            let s = synthetic::warp(&synthetic::shape(x, y));
+            // Mostly near the surface, some far off it.
+            let dz = if u() < 0.8 { 8.0 * u() - 4.0 } else { 60.0 * u() - 30.0 };
+            qs.push(Vector3::new(s[0], s[1], s[2] + dz));
+        }
+        let covered = assert_same(&tree, &grid, &qs);
+        // Band 0 keeps only the cells holding points (a layer 1-2 cells thick).
+        let want = if band > 0.0 { qs.len() / 2 } else { qs.len() / 10 };
+        assert!(covered > want, "cell {cell}: grid answered only {covered} queries");
+        assert!(covered < qs.len(), "cell {cell}: no query fell back to the tree");
+        let st = grid.grid_stats().unwrap();
+        assert!(st.cells > 0 && st.candidates >= st.cells);
+    }
+}
+
+#[test]
+fn grid_band_edges_and_fallback() {
+    // Plane z = 500 + 0.1 x, spacing 1 mm, over [-20, 20]^2.
+    let scan = plane_scan(20, 0.0);
+    let tree = ScanDistance::build(&scan, &ScanDistanceParams::default()).unwrap();
+    let (cell, band) = (1.0, 2.0);
+    let grid = ScanDistance::build(&scan, &grid_params(cell, band)).unwrap();
+    let n = Vector3::new(0.1, 0.0, -1.0).normalize();
+    let mut qs = Vec::new();
+    for &(x, y) in &[(3.3, -2.7), (-11.1, 7.9), (0.05, 0.45)] {
+        let base = Vector3::new(x, y, 500.0 + 0.1 * x);
+        for k in -40..=40 {
+            let o = 0.25 * k as f64;
+            let q = base + o * n;
+            qs.push(q);
+            // Within `band` of the data: always in the band.
+            if o.abs() <= band {
+                assert!(grid.grid_covers(&q), "offset {o} not in the band");
+            }
+            // Beyond the dilated cells (band + one cell diagonal): never.
+            if o.abs() > band + 2.0 * cell * 3f64.sqrt() {
+                assert!(!grid.grid_covers(&q), "offset {o} in the band");
+            }
+        }
+    }
+    // Beyond the scan's rim and far away: the tree answers, flags agree.
+    for q in [Vector3::new(30.0, 0.0, 503.0), Vector3::new(0.0, 0.0, 300.0), Vector3::new(1e9, -1e9, 0.0)] {
+        assert!(!grid.grid_covers(&q));
+        qs.push(q);
+    }
+    assert!(!grid.query(&Vector3::new(30.0, 0.0, 503.0)).usable());
+    // The rim of the band itself, on a cell boundary and just inside / outside it.
+    let edge = 20.0 + band;
+    for dx in [-1e-9, 0.0, 1e-9, 0.5] {
+        qs.push(Vector3::new(edge + dx, 0.0, 500.0 + 0.1 * (edge + dx)));
+    }
+    assert_same(&tree, &grid, &qs);
+    // A NaN query goes to the tree too.
+    let nan = Vector3::new(f64::NAN, 0.0, 500.0);
+    assert!(!grid.grid_covers(&nan));
+    assert_eq!(grid.query(&nan).point, tree.query(&nan).point);
+}
+
+#[test]
+fn grid_keeps_hole_and_rim_flags() {
+    let scan = plane_scan(20, 4.0);
+    let tree = ScanDistance::build(&scan, &ScanDistanceParams::default()).unwrap();
+    let grid = ScanDistance::build(&scan, &grid_params(1.0, 2.0)).unwrap();
+    let mut qs = Vec::new();
+    let mut u = uniforms(3);
+    for _ in 0..3000 {
+        let (x, y) = (50.0 * u() - 25.0, 50.0 * u() - 25.0);
+        qs.push(Vector3::new(x, y, 500.0 + 0.1 * x + 6.0 * u() - 3.0));
+    }
+    let covered = assert_same(&tree, &grid, &qs);
+    assert!(covered > 1000);
+    // Over the hole's centre: 4 mm from the data, outside the band, flagged
+    // off the surface by the tree; near the hole's rim: in the band and
+    // flagged the same way.
+    let centre = Vector3::new(0.0, 0.0, 499.5);
+    assert!(!grid.grid_covers(&centre) && !grid.query(&centre).usable());
+    let rim = Vector3::new(3.2, 0.3, 500.0);
+    assert!(grid.grid_covers(&rim));
+    let (a, b) = (tree.query(&rim), grid.query(&rim));
+    assert_eq!(a, b);
+    assert!(b.at_boundary || b.off_surface);
+}
+
+#[test]
+fn grid_breaks_ties_like_the_tree() {
+    // An exact integer lattice in the plane z = 0: queries at half-integer
+    // positions are equidistant from 2 or 4 points.
+    let mut scan = Vec::new();
+    for j in 0..15 {
+        for i in 0..15 {
+            scan.push([i as f64, j as f64, 0.0]);
+        }
+    }
+    // Scramble the scan order so ids do not follow positions.
+    let mut u = uniforms(11);
+    for i in (1..scan.len()).rev() {
+        let j = (u() * (i + 1) as f64) as usize;
+        scan.swap(i, j);
+    }
+    let p = ScanDistanceParams { outlier_factor: f64::INFINITY, ..ScanDistanceParams::default() };
+    let tree = ScanDistance::build(&scan, &p).unwrap();
+    for cell in [0.5, 1.0, 3.0] {
+        let grid = ScanDistance::build(
+            &scan,
+            &ScanDistanceParams {
+                method: DistanceMethod::Grid(GridParams { cell, ..Default::default() }),
+                ..p.clone()
+            },
+        )
+        .unwrap();
+        let mut qs = Vec::new();
+        for j in 0..28 {
+            for i in 0..28 {
+                qs.push(Vector3::new(0.5 * i as f64, 0.5 * j as f64, 0.5));
+            }
+        }
+        let covered = assert_same(&tree, &grid, &qs);
+        assert!(covered > qs.len() / 2, "cell {cell}: grid answered only {covered} queries");
+    }
+}
+
+#[test]
+fn grid_is_the_same_with_one_and_two_threads() {
+    use crate::register::kernel::fit::synthetic;
+    let scan = synthetic::scan(&synthetic::ScanSpec { n: 80, ..Default::default() });
+    let build = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| ScanDistance::build(&scan, &grid_params(1.0, 2.0)).unwrap())
+    };
+    let (a, b) = (build(1), build(2));
+    assert_eq!(a.grid_stats(), b.grid_stats());
+    let (ga, gb) = (a.grid.as_ref().unwrap(), b.grid.as_ref().unwrap());
+    assert!(ga.lists() == gb.lists());
+    let qs: Vec<[f64; 3]> = scan.iter().map(|p| [p[0] + 0.3, p[1] - 0.2, p[2] - 0.7]).collect();
+    assert_eq!(a.query_many(&qs), b.query_many(&qs));
+}
+
+#[test]
+fn grid_bad_parameters_are_errors() {
+    let scan = plane_scan(5, 0.0);
+    let with = |g: GridParams| {
+        ScanDistance::build(&scan, &ScanDistanceParams { method: DistanceMethod::Grid(g), ..Default::default() })
+    };
+    let d = GridParams::default();
+    for g in [
+        GridParams { cell: 0.0, ..d.clone() },
+        GridParams { cell: -1.0, ..d.clone() },
+        GridParams { cell: f64::NAN, ..d.clone() },
+        GridParams { cell: f64::INFINITY, ..d.clone() },
+        GridParams { band: -0.5, ..d.clone() },
+        GridParams { band: f64::NAN, ..d.clone() },
+        GridParams { max_candidates: 0, ..d.clone() },
+        // Far too many cells for the scan's extent.
+        GridParams { cell: 1e-6, ..d.clone() },
+    ] {
+        assert!(matches!(with(g.clone()), Err(DistanceError::BadParameter(_))), "{g:?} accepted");
+    }
+    assert!(with(d).is_ok());
+    assert_eq!(DistanceMethod::from_name("grid"), Some(DistanceMethod::Grid(GridParams::default())));
+    assert_eq!(DistanceMethod::from_name("kdtree"), Some(DistanceMethod::KdTree));
+    assert_eq!(DistanceMethod::from_name("octree"), None);
+}

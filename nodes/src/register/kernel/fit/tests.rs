@@ -53,6 +53,19 @@ fn recovers_a_known_smooth_warp_and_meets_constraints() {
 }
 
 #[test]
+fn the_grid_index_gives_the_same_fit_bit_for_bit() {
+    use crate::register::kernel::distance::{DistanceMethod, GridParams};
+    let (model, scan, cons) = problem();
+    let tree = fit(&model.vertices, &model.faces, &scan, &cons, &fast_params()).unwrap();
+    let mut p = fast_params();
+    p.distance.method = DistanceMethod::Grid(GridParams::default());
+    let grid = fit(&model.vertices, &model.faces, &scan, &cons, &p).unwrap();
+    assert_eq!(tree.vertices, grid.vertices);
+    assert_eq!(tree.energy, grid.energy);
+    assert_eq!(tree.displacements, grid.displacements);
+}
+
+#[test]
 fn constraints_hold_even_against_the_data() {
     // Targets pulled 3 mm off the scan along the camera axis: the data term
     // disagrees, the constraints must still hold exactly.
