@@ -404,6 +404,9 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
             dependents[j].push(i);
         }
     }
+    let producers: Vec<BTreeSet<usize>> =
+        graph.nodes.iter().map(|nd| nd.inputs.values().map(|(j, _)| *j).collect()).collect();
+    let level = bottom_levels(&producers, &dependents);
     let states: Vec<OnceLock<Vec<Arc<PortState>>>> = (0..n).map(|_| OnceLock::new()).collect();
     let mut records: Vec<Option<NodeRecord>> = (0..n).map(|_| None).collect();
     let events = Mutex::new(Vec::new());
@@ -579,10 +582,20 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
                     }
                 }
             }
-            // Launch computations while threads are free.
+            // Launch computations while threads are free, critical path first: the
+            // ready node with the longest chain of nodes still ahead of it, and among
+            // equals the one with more units, then graph order. The free threads are
+            // shared among the ready nodes of that highest level, in proportion to
+            // their units (rounded up, at least one); nodes further from the end of the
+            // graph wait for the next free thread.
+            to_launch.sort_by_key(|(i, plan)| (std::cmp::Reverse(level[*i]), std::cmp::Reverse(plan.units.len()), *i));
             while !to_launch.is_empty() && used_threads < threads {
                 let free = threads - used_threads;
-                let t = (free / to_launch.len()).max(1);
+                let top = level[to_launch[0].0];
+                let peer_units: usize =
+                    to_launch.iter().filter(|(j, _)| level[*j] == top).map(|(_, p)| p.units.len().max(1)).sum();
+                let units = to_launch[0].1.units.len().max(1);
+                let t = (free * units).div_ceil(peer_units).clamp(1, free);
                 let (i, plan) = to_launch.remove(0);
                 used_threads += t;
                 running.insert(i, t);
@@ -1459,6 +1472,27 @@ fn run_guarded(
     })
 }
 
+/// Each node's bottom level: the number of nodes on the longest chain from it to a
+/// node nothing depends on (1 for such a node). Finishers count as ends of the graph.
+/// `producers[i]` are the distinct nodes `i` reads from, `dependents[j]` the nodes that
+/// read from `j` (each once).
+fn bottom_levels(producers: &[BTreeSet<usize>], dependents: &[Vec<usize>]) -> Vec<usize> {
+    let n = producers.len();
+    let mut level = vec![1usize; n];
+    let mut left: Vec<usize> = dependents.iter().map(|d| d.len()).collect();
+    let mut queue: Vec<usize> = (0..n).filter(|&i| left[i] == 0).collect();
+    while let Some(j) = queue.pop() {
+        for &p in &producers[j] {
+            level[p] = level[p].max(level[j] + 1);
+            left[p] -= 1;
+            if left[p] == 0 {
+                queue.push(p);
+            }
+        }
+    }
+    level
+}
+
 /// The rayon pool a node runs in: exactly its thread budget.
 fn node_pool(threads: usize) -> Result<rayon::ThreadPool, String> {
     rayon::ThreadPoolBuilder::new()
@@ -1682,4 +1716,32 @@ fn run_sink(
         NodeRecord::finished(node, &plan_keys(plan), &plan.params_hash, &plan.input_keys, &[], ms, ms, true);
     record.rows = outputs.values().map(|b| b.num_rows() as u64).sum();
     Ok(NodeDone { ports, record })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::bottom_levels;
+    use std::collections::BTreeSet;
+
+    fn levels(edges: &[(usize, usize)], n: usize) -> Vec<usize> {
+        let mut producers = vec![BTreeSet::new(); n];
+        let mut dependents = vec![Vec::new(); n];
+        for &(from, to) in edges {
+            if producers[to].insert(from) {
+                dependents[from].push(to);
+            }
+        }
+        bottom_levels(&producers, &dependents)
+    }
+
+    #[test]
+    fn bottom_levels_count_the_longest_chain_to_an_end() {
+        // 0 -> 1 -> 2, and a lone node 3.
+        assert_eq!(levels(&[(0, 1), (1, 2)], 4), vec![3, 2, 1, 1]);
+        // A diamond with a long and a short arm: 0 -> 1 -> 2 -> 4, 0 -> 3 -> 4, and 5 -> 3.
+        assert_eq!(levels(&[(0, 1), (1, 2), (2, 4), (0, 3), (3, 4), (5, 3)], 6), vec![4, 3, 2, 2, 1, 3]);
+        // A node read twice by the same consumer counts once.
+        assert_eq!(levels(&[(0, 1), (0, 1)], 2), vec![2, 1]);
+        assert!(levels(&[], 0).is_empty());
+    }
 }
