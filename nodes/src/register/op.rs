@@ -381,6 +381,7 @@ struct FitStats {
     constraint_residual_max: f64,
     scale: f64,
     landmark_residual_max: f64,
+    folded: u32,
 }
 
 /// See [`Op::doc`].
@@ -400,7 +401,7 @@ impl Op for FitInitial {
          model, in the camera frame."
     }
     fn version(&self) -> u32 {
-        4
+        5
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![
@@ -464,7 +465,7 @@ impl Op for FitInitial {
         vec![
             PortDecl::new("mesh", "mesh", "the fitted base mesh per subject (frame 0, camera frame, mm; column `image` when the points carry it)"),
             PortDecl::new("transform", "transform", "the rigid part: generic model frame -> camera frame after ICP"),
-            PortDecl::new("stats", "table", "per subject: landmarks used and skipped (with the reason), ICP and FFD iterations, inlier fraction, mean distance, largest constraint residual, scale, largest landmark distance after the alignment"),
+            PortDecl::new("stats", "table", "per subject: landmarks used and skipped (with the reason), ICP and FFD iterations, inlier fraction, mean distance, largest constraint residual, scale, largest landmark distance after the alignment, and the number of triangles the FFD turned over (normal more than 90 degrees from the rigidly aligned model's)"),
         ]
     }
     fn partition(&self) -> Partition {
@@ -506,6 +507,9 @@ impl Op for FitInitial {
             let scan: Vec<[f64; 3]> = first.points.iter().map(|p| p.xyz).collect();
             let r = fit_initial(verts, &faces, &scan, &constraints, &ip)
                 .map_err(|e| OpError::new(format!("subject {s}, frame {}: {e}", first.frame)))?;
+            let start = r.rigid_transform.apply_all(verts);
+            let folded = crate::register::kernel::fit::folded_triangles(&start, &r.fit.vertices, &faces)
+                .map_err(|e| OpError::new(format!("subject {s}: {e}")))?;
             ctx.progress((meshes.len() + 1) as f64 / scans.len() as f64);
             for &(i, d) in &r.rejected {
                 skipped.push(format!(
@@ -525,6 +529,7 @@ impl Op for FitInitial {
                 constraint_residual_max: r.fit.constraint_residual_max,
                 scale: r.rigid_transform.scale,
                 landmark_residual_max: r.landmark_residual_max,
+                folded: folded as u32,
             });
             meshes.push((s.clone(), first.frame, first.image, r.fit.vertices));
             transforms.push((s.clone(), r.rigid_transform));
@@ -546,6 +551,7 @@ impl Op for FitInitial {
             ("constraint_residual_max_mm", io::f64s(st.iter().map(|r| r.constraint_residual_max))),
             ("scale", io::f64s(st.iter().map(|r| r.scale))),
             ("landmark_residual_max_mm", io::f64s(st.iter().map(|r| r.landmark_residual_max))),
+            ("folded_triangles", io::u32s(st.iter().map(|r| r.folded))),
         ]);
         Ok(Outputs::from([
             ("mesh".into(), mesh),

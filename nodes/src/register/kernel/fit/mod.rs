@@ -89,7 +89,7 @@ use std::fmt;
 mod mesh;
 mod pcg;
 pub mod synthetic;
-pub use mesh::vertex_normals;
+pub use mesh::{folded_triangles, vertex_normals};
 pub use pcg::SolverParams;
 
 /// Errors of the registration.
