@@ -395,17 +395,16 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
     let started_wall = std::time::SystemTime::now();
     let n = graph.nodes.len();
     let threads = opts.threads.max(1);
+    // The distinct nodes each node reads from, and the reverse.
+    let producers: Vec<BTreeSet<usize>> =
+        graph.nodes.iter().map(|nd| nd.inputs.values().map(|(j, _)| *j).collect()).collect();
     let mut dependents: Vec<Vec<usize>> = vec![Vec::new(); n];
-    let mut waiting: Vec<usize> = vec![0; n];
-    for (i, node) in graph.nodes.iter().enumerate() {
-        let producers: BTreeSet<usize> = node.inputs.values().map(|(j, _)| *j).collect();
-        waiting[i] = producers.len();
-        for j in producers {
+    for (i, ps) in producers.iter().enumerate() {
+        for &j in ps {
             dependents[j].push(i);
         }
     }
-    let producers: Vec<BTreeSet<usize>> =
-        graph.nodes.iter().map(|nd| nd.inputs.values().map(|(j, _)| *j).collect()).collect();
+    let mut waiting: Vec<usize> = producers.iter().map(|ps| ps.len()).collect();
     let level = bottom_levels(&producers, &dependents);
     let states: Vec<OnceLock<Vec<Arc<PortState>>>> = (0..n).map(|_| OnceLock::new()).collect();
     let mut records: Vec<Option<NodeRecord>> = (0..n).map(|_| None).collect();

@@ -28,19 +28,6 @@ pub fn skin_albedo(rest: &[[f64; 3]]) -> (Vec<f32>, Vec<[f32; 3]>) {
 /// See [`Op::doc`].
 pub struct SynthCapture;
 
-/// A geometry buffer without pixels, for `Renderer::trace_mesh_into` to size and fill.
-fn empty_buffer() -> GeometryBuffer {
-    GeometryBuffer {
-        width: 0,
-        height: 0,
-        state: Vec::new(),
-        point: Vec::new(),
-        proj_uv: Vec::new(),
-        albedo: Vec::new(),
-        rgb: Vec::new(),
-    }
-}
-
 fn model_from(p: &faceflow_engine::Params) -> Result<ImageModel, OpError> {
     let t = match p.get("image") {
         Some(toml::Value::Table(t)) => t.clone(),
@@ -164,7 +151,7 @@ impl Op for SynthCapture {
         // order in which tasks run change nothing.
         let render_all = || -> Result<(), OpError> {
             pixels.par_chunks_mut(per_block * npx).zip(tex_slots.par_iter_mut()).enumerate().try_for_each_init(
-                empty_buffer,
+                GeometryBuffer::default,
                 |gb, (b, (px, tex))| -> Result<(), OpError> {
                     let (si, block) = (b / blocks, b % blocks);
                     let (name, frames) = &truth[si];

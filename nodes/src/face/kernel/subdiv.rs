@@ -185,6 +185,16 @@ fn damped(positions: &[[f64; 3]], edge: [u32; 2], rule: Rule, s: Vec<(u32, f64)>
     NewVertex { edge, rule, alpha, stencil }
 }
 
+/// The four children of triangle `t` given the new vertices `[ab, bc, ca]` of its edges
+/// `t[0]-t[1]`, `t[1]-t[2]`, `t[2]-t[0]`: three corners and the middle, all oriented as `t`.
+fn split_1_to_4(t: &[u32; 3], [ab, bc, ca]: [u32; 3], tris: &mut Vec<[u32; 3]>) {
+    let (a, b, c) = (t[0], t[1], t[2]);
+    tris.push([a, ab, ca]);
+    tris.push([b, bc, ab]);
+    tris.push([c, ca, bc]);
+    tris.push([ab, bc, ca]);
+}
+
 impl Subdivision {
     /// Plans one subdivision step of a mesh with rest positions `positions`. The stencils
     /// depend on the connectivity and, through the damping factor, on the rest geometry;
@@ -205,12 +215,7 @@ impl Subdivision {
         let mid = |a: u32, b: u32| -> u32 { (n_vertices + top.edge(a, b).unwrap_or(0)) as u32 };
         let mut tris = Vec::with_capacity(triangles.len() * 4);
         for t in triangles {
-            let (a, b, c) = (t[0], t[1], t[2]);
-            let (ab, bc, ca) = (mid(a, b), mid(b, c), mid(c, a));
-            tris.push([a, ab, ca]);
-            tris.push([b, bc, ab]);
-            tris.push([c, ca, bc]);
-            tris.push([ab, bc, ca]);
+            split_1_to_4(t, [mid(t[0], t[1]), mid(t[1], t[2]), mid(t[2], t[0])], &mut tris);
         }
         Ok(Subdivision { n_parent: n_vertices, new_vertices, triangles: tris })
     }
@@ -279,14 +284,7 @@ impl Subdivision {
                         tris.push([ab, bc, c]);
                     }
                 }
-                _ => {
-                    let (a, b, c) = (t[0], t[1], t[2]);
-                    let (ab, bc, ca) = (m[0].unwrap_or(a), m[1].unwrap_or(b), m[2].unwrap_or(c));
-                    tris.push([a, ab, ca]);
-                    tris.push([b, bc, ab]);
-                    tris.push([c, ca, bc]);
-                    tris.push([ab, bc, ca]);
-                }
+                _ => split_1_to_4(t, [m[0].unwrap_or(t[0]), m[1].unwrap_or(t[1]), m[2].unwrap_or(t[2])], &mut tris),
             }
         }
         step.triangles = tris;

@@ -196,7 +196,9 @@ pub enum PixelState {
 }
 
 /// Per-camera-pixel result of tracing, row-major. Also the ground truth of a frame.
-#[derive(Clone, Debug, PartialEq)]
+/// `GeometryBuffer::default()` is an empty buffer for `Renderer::trace_mesh_into` to
+/// size and fill.
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct GeometryBuffer {
     /// Image width (camera pixels).
     pub width: u32,
@@ -641,7 +643,6 @@ impl Renderer {
         image_key: u64,
         out: &mut Vec<u16>,
     ) -> Result<(), RenderError> {
-        self.check(gb, set, step, model)?;
         out.resize(gb.state.len(), 0);
         self.shade_to(gb, set, step, model, image_key, out)
     }

@@ -272,15 +272,7 @@ fn reused_buffers_give_the_fresh_results() {
     let rig = Rig::default_synthetic();
     let r = Renderer::new(&rig).unwrap();
     let m = ImageModel::default();
-    let mut gb = GeometryBuffer {
-        width: 0,
-        height: 0,
-        state: Vec::new(),
-        point: Vec::new(),
-        proj_uv: Vec::new(),
-        albedo: Vec::new(),
-        rgb: Vec::new(),
-    };
+    let mut gb = GeometryBuffer::default();
     let n = (rig.camera.width * rig.camera.height) as usize;
     let mut images = vec![0u16; 3 * n];
     let mut tex = vec![0u8; 3 * n];
