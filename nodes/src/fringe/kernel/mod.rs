@@ -470,18 +470,27 @@ impl Decoder {
         stats.groups_dropped = offset.iter().filter(|o| o.is_none()).count();
         let mut order = vec![0i32; w * h];
         let mut valid = vec![false; w * h];
-        let mut kept = 0usize;
-        for p in 0..w * h {
-            let l = g.label[p];
-            if l == NO_GROUP {
-                continue;
-            }
-            if let Some(k) = offset[l as usize] {
-                order[p] = g.order[p] + k;
-                valid[p] = true;
-                kept += 1;
-            }
-        }
+        let kept: usize = order
+            .par_chunks_mut(w)
+            .zip(valid.par_chunks_mut(w))
+            .enumerate()
+            .map(|(j, (o, v))| {
+                let mut kept = 0;
+                for i in 0..w {
+                    let p = j * w + i;
+                    let l = g.label[p];
+                    if l == NO_GROUP {
+                        continue;
+                    }
+                    if let Some(k) = offset[l as usize] {
+                        o[i] = g.order[p] + k;
+                        v[i] = true;
+                        kept += 1;
+                    }
+                }
+                kept
+            })
+            .sum();
         let before = m.mask.iter().filter(|&&b| b).count();
         stats.pixels_dropped += before - kept;
         Ok((order, valid))
@@ -499,40 +508,63 @@ impl Decoder {
         let pw = self.rig.projector.width as f64;
         let [z0, z1] = self.cfg.depth_range;
         let scale = period / TAU;
-        let rows: Vec<(Points, usize)> = (0..m.height)
+        // Blocks of rows in parallel (few allocations: each block's buffers are sized
+        // to its valid pixels up front), joined in raster order into buffers of the exact
+        // total size.
+        const ROWS: usize = 16;
+        let blocks: Vec<(Points, usize)> = (0..m.height.div_ceil(ROWS))
             .into_par_iter()
-            .map(|j| {
-                let mut pts = Points::default();
+            .map(|b| {
+                let (j0, j1) = (b * ROWS, ((b + 1) * ROWS).min(m.height));
+                let cap = valid[j0 * w..j1 * w].iter().filter(|&&v| v).count();
+                let mut pts = Points {
+                    u: Vec::with_capacity(cap),
+                    v: Vec::with_capacity(cap),
+                    x: Vec::with_capacity(cap),
+                    y: Vec::with_capacity(cap),
+                    z: Vec::with_capacity(cap),
+                    quality: Vec::with_capacity(cap),
+                };
                 let mut rejected = 0usize;
-                for i in 0..w {
-                    let p = j * w + i;
-                    if !valid[p] {
-                        continue;
-                    }
-                    let col = (m.phase[p] as f64 + TAU * order[p] as f64) * scale;
-                    let ok = if (-0.5..=pw - 0.5).contains(&col) { self.tri.point(p, col) } else { None };
-                    match ok {
-                        Some(x) if x[2] >= z0 && x[2] <= z1 => {
-                            let xf = [x[0] as f32, x[1] as f32, x[2] as f32];
-                            if xf.iter().all(|c| c.is_finite()) && m.modulation[p].is_finite() {
-                                pts.u.push(i as u16);
-                                pts.v.push(j as u16);
-                                pts.x.push(xf[0]);
-                                pts.y.push(xf[1]);
-                                pts.z.push(xf[2]);
-                                pts.quality.push(m.modulation[p]);
-                            } else {
-                                rejected += 1;
-                            }
+                for j in j0..j1 {
+                    for i in 0..w {
+                        let p = j * w + i;
+                        if !valid[p] {
+                            continue;
                         }
-                        _ => rejected += 1,
+                        let col = (m.phase[p] as f64 + TAU * order[p] as f64) * scale;
+                        let ok = if (-0.5..=pw - 0.5).contains(&col) { self.tri.point(p, col) } else { None };
+                        match ok {
+                            Some(x) if x[2] >= z0 && x[2] <= z1 => {
+                                let xf = [x[0] as f32, x[1] as f32, x[2] as f32];
+                                if xf.iter().all(|c| c.is_finite()) && m.modulation[p].is_finite() {
+                                    pts.u.push(i as u16);
+                                    pts.v.push(j as u16);
+                                    pts.x.push(xf[0]);
+                                    pts.y.push(xf[1]);
+                                    pts.z.push(xf[2]);
+                                    pts.quality.push(m.modulation[p]);
+                                } else {
+                                    rejected += 1;
+                                }
+                            }
+                            _ => rejected += 1,
+                        }
                     }
                 }
                 (pts, rejected)
             })
             .collect();
-        let mut out = Points::default();
-        for (mut r, rej) in rows {
+        let total: usize = blocks.iter().map(|(p, _)| p.len()).sum();
+        let mut out = Points {
+            u: Vec::with_capacity(total),
+            v: Vec::with_capacity(total),
+            x: Vec::with_capacity(total),
+            y: Vec::with_capacity(total),
+            z: Vec::with_capacity(total),
+            quality: Vec::with_capacity(total),
+        };
+        for (mut r, rej) in blocks {
             out.append(&mut r);
             stats.pixels_rejected += rej;
         }

@@ -185,21 +185,30 @@ fn reliability(phase: &[f32], mask: &[bool], w: usize, h: usize) -> Vec<f32> {
 /// `2^-(key_bits - 9)`; closer keys keep edge-index (raster) order.
 fn radix_sort_by_key(items: &mut Vec<u64>, key_bits: u32) {
     let key_bits = key_bits.clamp(1, 32);
-    let mut tmp = vec![0u64; items.len()];
+    // Digits from the lowest sorted bit up, at most 12 bits each (8- and 11-bit digits
+    // measured no faster here).
+    const DIGIT: u32 = 12;
+    let mut digits: Vec<(u32, u32)> = Vec::new();
     let mut lo = 32 - key_bits;
     while lo < 32 {
-        let bits = (32 - lo).min(12);
-        let buckets = 1usize << bits;
-        let shift = 32 + lo;
+        let bits = (32 - lo).min(DIGIT);
+        digits.push((32 + lo, bits));
         lo += bits;
-        let mut count = vec![0usize; buckets];
-        for &x in items.iter() {
-            count[((x >> shift) as usize) & (buckets - 1)] += 1;
+    }
+    // All histograms in one read of the items.
+    let mut counts: Vec<Vec<usize>> = digits.iter().map(|&(_, bits)| vec![0usize; 1 << bits]).collect();
+    for &x in items.iter() {
+        for (c, &(shift, bits)) in counts.iter_mut().zip(&digits) {
+            c[((x >> shift) as usize) & ((1 << bits) - 1)] += 1;
         }
+    }
+    let mut tmp = vec![0u64; items.len()];
+    for (count, &(shift, bits)) in counts.iter_mut().zip(&digits) {
         // Skip passes where every key has the same digit.
         if count.contains(&items.len()) {
             continue;
         }
+        let mask = (1usize << bits) - 1;
         let mut sum = 0;
         for c in count.iter_mut() {
             let t = *c;
@@ -207,7 +216,7 @@ fn radix_sort_by_key(items: &mut Vec<u64>, key_bits: u32) {
             sum += t;
         }
         for &x in items.iter() {
-            let d = ((x >> shift) as usize) & (buckets - 1);
+            let d = ((x >> shift) as usize) & mask;
             tmp[count[d]] = x;
             count[d] += 1;
         }
@@ -241,10 +250,40 @@ fn find_weighted(node: &mut [u64], mut x: u32) -> (u32, i32) {
     }
 }
 
+/// Root of `x` and the fringe order of `x` relative to it, without modifying the
+/// forest (same result as [`find_weighted`]).
+#[inline]
+fn find_root(node: &[u64], mut x: u32) -> (u32, i32) {
+    let mut acc = 0i32;
+    loop {
+        let nx = node[x as usize];
+        let p = (nx >> 32) as u32;
+        if p == x {
+            return (x, acc);
+        }
+        acc += nx as u32 as i32;
+        x = p;
+    }
+}
+
+/// Asks the cache for `node[i]` ahead of its use; no effect on any result.
+#[inline(always)]
+fn prefetch(node: &[u64], i: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        // SAFETY: a prefetch is a hint only: it never faults, for any address, and
+        // reads nothing into the program. SSE is part of the x86_64 baseline.
+        unsafe { _mm_prefetch::<_MM_HINT_T0>(node.as_ptr().wrapping_add(i) as *const i8) };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (node, i);
+}
+
 /// Unwraps a wrapped phase map (values in [-pi, pi]) over the valid pixels of `mask`.
 ///
-/// Runs the reliability computation on the caller's rayon pool; sorting and merging are
-/// sequential. The output is identical for any thread count.
+/// Runs the per-pixel passes (mask, reliability, edge list, final labels) on the caller's
+/// rayon pool; sorting and merging are sequential. The output is identical for any thread count.
 pub fn unwrap_spatial(
     phase: &[f32],
     mask: &[bool],
@@ -258,57 +297,98 @@ pub fn unwrap_spatial(
     if n > u32::MAX as usize / 2 {
         return Err(DecodeError::BadConfig("image too large to unwrap".into()));
     }
+    if n == 0 {
+        return Ok(Groups { width, height, order: Vec::new(), label: Vec::new(), sizes: Vec::new() });
+    }
     // A NaN phase would poison the ordering: treat it as masked.
     let clean = usable(phase, mask, width, height, params.max_phase_step);
     let mask = &clean[..];
     let rel = reliability(phase, mask, width, height);
 
-    // Edges: id = 2 p (to the right) or 2 p + 1 (downwards); rows in parallel, joined
-    // in row order.
-    let rows: Vec<Vec<u64>> = (0..height)
+    // Edges: id = 2 p (to the right) or 2 p + 1 (downwards), in raster order; rows in
+    // parallel, each writing its own slice of the list. When the sort looks at no more
+    // than 30 key bits, the two lowest bits of the key (ignored by the sort) carry the
+    // edge's relative order plus one, so the merge loop need not read the phase.
+    let key_bits = params.key_bits.clamp(1, 32);
+    let packed = key_bits <= 30;
+    let edge_ok = |p: usize, i: usize, j: usize| -> (bool, bool) {
+        if !mask[p] {
+            return (false, false);
+        }
+        (i + 1 < width && mask[p + 1], j + 1 < height && mask[p + width])
+    };
+    let counts: Vec<usize> = (0..height)
         .into_par_iter()
         .map(|j| {
-            let row = j * width;
-            let mut out = Vec::with_capacity(2 * width);
-            for i in 0..width {
-                let p = row + i;
-                if !mask[p] {
-                    continue;
-                }
-                if i + 1 < width && mask[p + 1] {
-                    let key = (rel[p] + rel[p + 1]).to_bits() as u64;
-                    out.push((key << 32) | (2 * p) as u64);
-                }
-                if j + 1 < height && mask[p + width] {
-                    let key = (rel[p] + rel[p + width]).to_bits() as u64;
-                    out.push((key << 32) | (2 * p + 1) as u64);
-                }
-            }
-            out
+            (0..width)
+                .map(|i| {
+                    let (r, d) = edge_ok(j * width + i, i, j);
+                    r as usize + d as usize
+                })
+                .sum()
         })
         .collect();
-    let mut edges: Vec<u64> = Vec::with_capacity(rows.iter().map(|r| r.len()).sum());
-    for r in &rows {
-        edges.extend_from_slice(r);
+    let mut edges = vec![0u64; counts.iter().sum()];
+    {
+        let mut slices: Vec<(usize, &mut [u64])> = Vec::with_capacity(height);
+        let mut rest = &mut edges[..];
+        for (j, &c) in counts.iter().enumerate() {
+            let (head, tail) = rest.split_at_mut(c);
+            slices.push((j, head));
+            rest = tail;
+        }
+        let edge = |p: usize, q: usize, id: usize| -> u64 {
+            let mut key = (rel[p] + rel[q]).to_bits();
+            if packed {
+                key = (key & !3) | (jump(phase[p], phase[q]) + 1) as u32;
+            }
+            ((key as u64) << 32) | id as u64
+        };
+        slices.into_par_iter().for_each(|(j, out)| {
+            let mut k = 0;
+            for i in 0..width {
+                let p = j * width + i;
+                let (r, d) = edge_ok(p, i, j);
+                if r {
+                    out[k] = edge(p, p + 1, 2 * p);
+                    k += 1;
+                }
+                if d {
+                    out[k] = edge(p, p + width, 2 * p + 1);
+                    k += 1;
+                }
+            }
+        });
     }
-    drop(rows);
-    radix_sort_by_key(&mut edges, params.key_bits);
+    radix_sort_by_key(&mut edges, key_bits);
 
     // Kruskal over the sorted edges (Herráez's group merges are exactly its merges):
     // a union-find forest whose links carry the fringe order of a node relative to its
-    // parent, packed as (parent << 32 | order as u32) so one access reads both.
+    // parent, packed as (parent << 32 | order as u32) so one access reads both. The
+    // loop is bound by the latency of random accesses to the forest: the nodes of the
+    // edge a few places ahead are prefetched.
+    const AHEAD: usize = 12;
     let mut node: Vec<u64> = (0..n as u64).map(|p| p << 32).collect();
-    for &e in &edges {
+    let ends = |e: u64| -> (u32, u32) {
         let id = (e & 0xffff_ffff) as u32;
         let a = id >> 1;
-        let b = if id & 1 == 0 { a + 1 } else { a + width as u32 };
+        (a, if id & 1 == 0 { a + 1 } else { a + width as u32 })
+    };
+    for (i, &e) in edges.iter().enumerate() {
+        if let Some(&f) = edges.get(i + AHEAD) {
+            let (fa, fb) = ends(f);
+            prefetch(&node, fa as usize);
+            prefetch(&node, fb as usize);
+        }
+        let (a, b) = ends(e);
         let (ra, ka) = find_weighted(&mut node, a);
         let (rb, kb) = find_weighted(&mut node, b);
         if ra == rb {
             continue;
         }
+        let j = if packed { ((e >> 32) & 3) as i32 - 1 } else { jump(phase[a as usize], phase[b as usize]) };
         // Order that puts b's root next to a: U(b) - U(a) in [-pi, pi].
-        let m = ka - kb + jump(phase[a as usize], phase[b as usize]);
+        let m = ka - kb + j;
         // Link by index: deterministic; path halving keeps the trees shallow.
         if rb < ra {
             node[rb as usize] = ((ra as u64) << 32) | (m as u32 as u64);
@@ -316,27 +396,38 @@ pub fn unwrap_spatial(
             node[ra as usize] = ((rb as u64) << 32) | ((-m) as u32 as u64);
         }
     }
+    drop(edges);
 
-    // Labels in raster order of each group's first pixel; orders relative to the root.
+    // Root and order relative to it of every pixel (rows in parallel, read-only walks:
+    // the result is that of the sequential finds), then labels in raster order of each
+    // group's first pixel.
     let mut order = vec![0i32; n];
     let mut label = vec![NO_GROUP; n];
+    order.par_chunks_mut(width).zip(label.par_chunks_mut(width)).enumerate().for_each(|(j, (o, l))| {
+        for i in 0..width {
+            let p = j * width + i;
+            if mask[p] {
+                let (r, k) = find_root(&node, p as u32);
+                l[i] = r;
+                o[i] = k;
+            }
+        }
+    });
+    drop(node);
     let mut root_label = vec![NO_GROUP; n];
     let mut all_sizes: Vec<u32> = Vec::new();
-    for p in 0..n {
-        if !mask[p] {
+    for l in label.iter_mut() {
+        if *l == NO_GROUP {
             continue;
         }
-        let (r, k) = find_weighted(&mut node, p as u32);
-        let l = &mut root_label[r as usize];
-        if *l == NO_GROUP {
-            *l = all_sizes.len() as u32;
+        let g = &mut root_label[*l as usize];
+        if *g == NO_GROUP {
+            *g = all_sizes.len() as u32;
             all_sizes.push(0);
         }
-        all_sizes[*l as usize] += 1;
-        label[p] = *l;
-        order[p] = k;
+        all_sizes[*g as usize] += 1;
+        *l = *g;
     }
-    drop(node);
     // Drop small groups and renumber the rest (raster order of their seeds is kept).
     let mut remap = vec![NO_GROUP; all_sizes.len()];
     let mut sizes: Vec<u32> = Vec::new();
@@ -403,6 +494,28 @@ mod tests {
                 assert_eq!(g.label[p], NO_GROUP);
             }
         }
+    }
+
+    #[test]
+    fn full_precision_keys_and_thread_counts_give_the_same_groups() {
+        // key_bits above 30 leaves no spare key bits for the edge's relative order, so
+        // the merge loop reads the phase instead; on a noise-free surface every
+        // spanning tree gives the same unwrapping.
+        let (w, h) = (80, 60);
+        let (t, m) = surface(w, h);
+        let wrapped: Vec<f32> = t.iter().map(|&x| wrap64(x) as f32).collect();
+        let run = |threads: usize, key_bits: u32| {
+            let p = SpatialParams { key_bits, ..SpatialParams::default() };
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| unwrap_spatial(&wrapped, &m, w, h, &p).unwrap())
+        };
+        let a = run(1, 24);
+        assert_eq!(a, run(3, 24));
+        assert_eq!(a, run(2, 32));
+        assert_eq!(run(1, 32), run(3, 32));
     }
 
     #[test]

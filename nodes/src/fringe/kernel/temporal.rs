@@ -11,6 +11,7 @@
 //! projector (then [`coarsest_order`] gives its order from the phase alone), or its order
 //! comes from spatial unwrapping with the marker or the working-distance prior.
 
+use rayon::prelude::*;
 use std::f64::consts::TAU;
 
 use super::error::DecodeError;
@@ -69,20 +70,27 @@ pub fn refine_order(
     }
     let ratio = coarse_period / fine_period;
     let mut order = vec![0i32; width * height];
-    for p in 0..width * height {
-        if !mask[p] {
-            continue;
+    // Rows in parallel: every pixel is independent, so the result does not depend on
+    // the thread count.
+    let row = width.max(1);
+    order.par_chunks_mut(row).zip(mask.par_chunks_mut(row)).enumerate().for_each(|(j, (order, mask))| {
+        let base = j * row;
+        for (i, (o, m)) in order.iter_mut().zip(mask.iter_mut()).enumerate() {
+            if !*m {
+                continue;
+            }
+            let p = base + i;
+            let abs_c = coarse_phase[p] as f64 + TAU * coarse_order[p] as f64;
+            let pred = abs_c * ratio;
+            let phi = fine_phase[p] as f64;
+            let k = ((pred - phi) / TAU).round();
+            if !k.is_finite() || k.abs() > 1e8 || (phi + TAU * k - pred).abs() > params.tolerance {
+                *m = false;
+                continue;
+            }
+            *o = k as i32;
         }
-        let abs_c = coarse_phase[p] as f64 + TAU * coarse_order[p] as f64;
-        let pred = abs_c * ratio;
-        let phi = fine_phase[p] as f64;
-        let k = ((pred - phi) / TAU).round();
-        if !k.is_finite() || k.abs() > 1e8 || (phi + TAU * k - pred).abs() > params.tolerance {
-            mask[p] = false;
-            continue;
-        }
-        order[p] = k as i32;
-    }
+    });
     Ok(order)
 }
 

@@ -228,6 +228,21 @@ fn output_is_identical_for_one_and_two_threads() {
         rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap().install(|| dec.decode(&refs(&ims), 0).unwrap())
     };
     assert_eq!(run(1), run(2));
+    assert_eq!(run(1), run(3));
+    // Temporal path (row-parallel order refinement).
+    let rig2 = two_set_rig();
+    let t2 = truth(&rig2, &scene);
+    let ims2 = render(&rig2, &scene, &t2, 0, 6);
+    let cfg = DecodeConfig { unwrap: UnwrapMethod::Temporal, ..DecodeConfig::default() };
+    let dec2 = Decoder::new(&rig2, &cfg).unwrap();
+    let run2 = |n: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .unwrap()
+            .install(|| dec2.decode(&refs(&ims2), 0).unwrap())
+    };
+    assert_eq!(run2(1), run2(3));
 }
 
 #[test]
