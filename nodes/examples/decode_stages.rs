@@ -25,6 +25,30 @@ fn min_ms<F: FnMut()>(reps: usize, mut f: F) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
+/// CPU time of the calling thread, ns (Linux; 0 elsewhere).
+fn thread_cpu_ns() -> u64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().and_then(|x| x.parse().ok()))
+        .unwrap_or(0)
+}
+
+/// Minimum CPU time of one call (ms) on a one-thread pool: less sensitive to the other
+/// load of a shared machine than wall time (but not to its cache and memory traffic).
+fn cpu_ms<F: FnMut() + Send>(reps: usize, mut f: F) -> f64 {
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    pool.install(|| {
+        f();
+        (0..reps)
+            .map(|_| {
+                let t0 = thread_cpu_ns();
+                f();
+                (thread_cpu_ns() - t0) as f64 / 1e6
+            })
+            .fold(f64::INFINITY, f64::min)
+    })
+}
+
 /// FNV-1a over a stream of 32-bit words.
 fn fnv(words: impl Iterator<Item = u32>) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
@@ -86,6 +110,14 @@ fn main() {
             total - phase - unwrap
         );
 
+        let c_total = cpu_ms(reps, || {
+            std::hint::black_box(dec.decode(&r, 0).unwrap());
+        });
+        let c_unwrap = cpu_ms(reps, || {
+            std::hint::black_box(unwrap_spatial(&m.phase, &m.mask, 512, 512, &cfg.spatial).unwrap());
+        });
+        println!("spatial : CPU on one thread: total {c_total:.2} ms, unwrap {c_unwrap:.2} ms");
+
         let mut rig2 = Rig::default_synthetic();
         rig2.fringes.push(FringeSet { period: 1200.0, steps: 3, marker: None });
         let t2 = truth(&rig2, &scene);
@@ -106,5 +138,9 @@ fn main() {
             "temporal: total {total2:.2} ms = phase x2 {phase2:.2} + rest (orders, triangulation) {:.2}",
             total2 - phase2
         );
+        let c_total2 = cpu_ms(reps, || {
+            std::hint::black_box(dec2.decode(&r2, 0).unwrap());
+        });
+        println!("temporal: CPU on one thread: total {c_total2:.2} ms");
     });
 }
