@@ -9,7 +9,8 @@
 //!
 //! Both answer identically (tests), so only time differs. One thread
 //! (`RAYON_NUM_THREADS` is ignored: a 1-thread pool), since the figure is a
-//! comparison on a shared 2-core machine.
+//! comparison on a shared 2-core machine; the last case is the k-d tree fit on
+//! a 2-thread pool, the "one fine fit on this 2-core machine".
 //!
 //! `cargo bench --bench distance`.
 
@@ -77,6 +78,12 @@ fn bench_distance(c: &mut Criterion) {
             b.iter(|| pool.install(|| fit(&model.vertices, &model.faces, &scan, &cons, &p).unwrap()))
         });
     }
+    // The figure: the same fine fit on both cores of the machine.
+    let pool2 = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    let p = FitParams::tracking();
+    g.bench_function("fine_fit_kdtree_2_threads", |b| {
+        b.iter(|| pool2.install(|| fit(&model.vertices, &model.faces, &scan, &cons, &p).unwrap()))
+    });
     g.finish();
 }
 
