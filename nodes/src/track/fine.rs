@@ -74,7 +74,7 @@ impl Op for TrackFine {
          sequence). A frame whose fit keeps too few inliers is flagged in `quality` and keeps its starting mesh."
     }
     fn version(&self) -> u32 {
-        3
+        4
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![
@@ -87,8 +87,8 @@ impl Op for TrackFine {
             ParamDecl::new(
                 "prior_weight",
                 ParamTy::Float { min: Some(0.0), max: None },
-                0.1,
-                "weight (1/mm^2) of the prior that keeps the FFD near its start, w |d|^2 / n over the active control displacements: the distance data see motion along the normals only, so without it the fit may slide the surface along itself (paper.toml, 3 x 150 frames: 0.1 gives mean drift 0.42 mm and transfer 0.53 mm, 0.03 gives 0.49 and 0.67)",
+                0.3,
+                "weight (1/mm^2) of the prior that keeps the FFD near its start, w |d|^2 / n over the active control displacements: the distance data see motion along the normals only, so without it the fit may slide the surface along itself. paper.toml, 3 x 150 frames, mean drift / worst frame / morph end points' worst frame (lambda = 0): 0.03 gives 0.49 mm / - / -, 0.1 gives 0.451 / 1.96 / 0.56 mm, 0.3 gives 0.424 / 2.14 / 0.07 mm, 1.0 gives 0.422 / 2.35 / 0.94 mm (with lambda = 1e-8): larger weights keep the rest frames steadier but hold the apex back",
             ),
             ParamDecl::new(
                 "refine",
