@@ -276,6 +276,15 @@ impl Cache {
                 return Err(e);
             }
         };
+        // The note written after the rename vouches for the files only if they are
+        // strictly older than it (racy timestamps, see `stat_note_holds`). Files are
+        // stamped with the kernel's coarse clock, so a small entry written in the
+        // same tick as its note would be read again in full on the next lookup
+        // (2.3 s of hashing on the first rerun of paper.toml). Nobody else can touch
+        // the files while they sit in our private tmp/ folder, so waiting here for
+        // the clock to pass them costs at most a tick and weakens nothing.
+        let files: Vec<PathBuf> = m.ports.values().map(|pe| tmp.join(&pe.file)).collect();
+        crate::hash::wait_until_after(&tmp.join(".tick"), &files.iter().map(PathBuf::as_path).collect::<Vec<_>>());
         let dst = self.entry_dir(key);
         let parent = dst.parent().expect("entry dirs have parents");
         fs::create_dir_all(parent).map_err(io_err(parent))?;

@@ -731,6 +731,9 @@ pub fn run(graph: &Graph, registry: &Registry, opts: &RunOptions<'_>) -> RunRepo
             }
             match outputs.get(&node.id, &ex.port).and_then(|b| table::write_table(&ex.path, &b)) {
                 Ok(()) => {
+                    // Hash only once the clock has passed the file's time, so the note
+                    // below vouches for it at once (see `tick_probe`).
+                    crate::hash::wait_until_after(&tick_probe(&opts.cache), &[&ex.path]);
                     if let (Some(p), Some(h)) = (&stamp, file_hash(&ex.path)) {
                         if crate::hash::write_atomic(p, &h).is_ok() {
                             crate::hash::write_stat_note(&stat_note_of(p), &[&ex.path]);
@@ -1598,6 +1601,19 @@ fn sink_stamp_hit(cache: &Cache, stamp_key: &str, port: &str) -> Option<RecordBa
 }
 
 /// Where a sink stamp's note of its files' sizes and modification times lives.
+/// A scratch file for [`crate::hash::wait_until_after`], unique to this process and
+/// call. A file's note (size and modification time) only vouches for it when the file
+/// is strictly older than the note, and file times come from the kernel's coarse
+/// clock; waiting for that clock to pass a file just written, before hashing it,
+/// lets the note written after the hash hold on the next run instead of making that
+/// run read the file in full again. A change after the wait gets a later time, so
+/// nothing goes unseen that the note would not have caught anyway.
+fn tick_probe(cache: &Cache) -> std::path::PathBuf {
+    static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    cache.root().join("tmp").join(format!(".tick-{}-{n}", std::process::id()))
+}
+
 fn sink_stat_path(cache: &Cache, stamp_key: &str) -> std::path::PathBuf {
     cache.root().join("exports").join(format!("sink-{stamp_key}.stat"))
 }
@@ -1679,6 +1695,14 @@ fn run_sink(
         .map_err(|e| format!("node `{}` (op `{}`) failed: {}", node.id, node.op.name(), e.message))?;
     if let (Some(port), Some(sk)) = (node.op.sink_files(), &stamp_key) {
         if let Some(listing) = outputs.get(port) {
+            if let Some(paths) =
+                listing.column_by_name("path").and_then(|c| c.as_any().downcast_ref::<arrow_array::StringArray>())
+            {
+                use arrow_array::Array;
+                let files: Vec<&std::path::Path> =
+                    (0..paths.len()).map(|i| std::path::Path::new(paths.value(i))).collect();
+                crate::hash::wait_until_after(&tick_probe(cache), &files);
+            }
             let stamped = stamp_listing(listing)
                 .map_err(|e| format!("node `{}` (op `{}`): output `{port}`: {e}", node.id, node.op.name()))?;
             // A stamp that cannot be stored only costs a rerun next time.

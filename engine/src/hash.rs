@@ -189,6 +189,30 @@ pub fn write_stat_note(note: &Path, files: &[&Path]) {
     let _ = write_atomic(note, &text);
 }
 
+/// Waits (at most about 0.2 s) until a file written now would get a modification time
+/// later than every file in `files`, probing the file system's own clock with the
+/// scratch file `probe` (removed afterwards). Then a note written after it vouches for
+/// `files` at once (see [`stat_note_holds`]) instead of after their next full read.
+pub fn wait_until_after(probe: &Path, files: &[&Path]) {
+    let Some(newest) = files.iter().filter_map(|f| file_stat(f)).map(|(_, t)| t).max() else {
+        return;
+    };
+    if let Some(dir) = probe.parent() {
+        let _ = std::fs::create_dir_all(dir);
+    }
+    for _ in 0..200 {
+        if std::fs::write(probe, b"").is_err() {
+            return;
+        }
+        match file_stat(probe) {
+            Some((_, t)) if t > newest => break,
+            Some(_) => std::thread::sleep(std::time::Duration::from_millis(1)),
+            None => break,
+        }
+    }
+    let _ = std::fs::remove_file(probe);
+}
+
 /// Whether every file still has the size and modification time `note` records and is
 /// strictly older than the note. The second condition is git's rule against racy
 /// timestamps: a file changed in the same clock tick as the note, with the same size,
@@ -244,6 +268,26 @@ mod tests {
             toml::from_str::<toml::Table>("x = { a = 1, y = { z = [1, 2, { w = 4 }] } }").unwrap().into();
         assert_eq!(h(|k| k.value(&a)), h(|k| k.value(&b)));
         assert_ne!(h(|k| k.value(&a)), h(|k| k.value(&c)));
+    }
+
+    #[test]
+    fn a_note_written_after_waiting_vouches_for_fresh_files_at_once() {
+        let dir = std::env::temp_dir().join(format!("faceflow-hash-tick-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for round in 0..20 {
+            let f = dir.join(format!("f{round}"));
+            std::fs::write(&f, b"data").unwrap();
+            wait_until_after(&dir.join(".tick"), &[&f]);
+            assert!(!dir.join(".tick").exists(), "the probe is removed");
+            let note = dir.join(format!("n{round}"));
+            write_stat_note(&note, &[&f]);
+            assert!(stat_note_holds(&note, &[&f]), "round {round}: the note is racy");
+            // A later change of the file, same size, is still seen.
+            std::thread::sleep(std::time::Duration::from_millis(20));
+            std::fs::write(&f, b"DATA").unwrap();
+            assert!(!stat_note_holds(&note, &[&f]), "round {round}: a changed file passed");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
