@@ -1555,12 +1555,15 @@ fn export_unchanged(stamp: &std::path::Path, path: &std::path::Path) -> bool {
 }
 
 /// A sink's listing with a `blake3` column: the hash of every listed file as written.
-fn stamp_listing(listing: &RecordBatch) -> Result<RecordBatch, String> {
+/// The files are hashed only once the clock has passed their times (see `tick_probe`).
+fn stamp_listing(cache: &Cache, listing: &RecordBatch) -> Result<RecordBatch, String> {
     use arrow_array::{Array, StringArray};
     let paths = listing
         .column_by_name("path")
         .and_then(|c| c.as_any().downcast_ref::<StringArray>())
         .ok_or("a sink's file listing needs a Utf8 column `path`")?;
+    let files: Vec<&std::path::Path> = (0..paths.len()).map(|i| std::path::Path::new(paths.value(i))).collect();
+    crate::hash::wait_until_after(&tick_probe(cache), &files);
     let hashes: Vec<String> = (0..paths.len())
         .map(|i| {
             file_hash(std::path::Path::new(paths.value(i)))
@@ -1695,15 +1698,7 @@ fn run_sink(
         .map_err(|e| format!("node `{}` (op `{}`) failed: {}", node.id, node.op.name(), e.message))?;
     if let (Some(port), Some(sk)) = (node.op.sink_files(), &stamp_key) {
         if let Some(listing) = outputs.get(port) {
-            if let Some(paths) =
-                listing.column_by_name("path").and_then(|c| c.as_any().downcast_ref::<arrow_array::StringArray>())
-            {
-                use arrow_array::Array;
-                let files: Vec<&std::path::Path> =
-                    (0..paths.len()).map(|i| std::path::Path::new(paths.value(i))).collect();
-                crate::hash::wait_until_after(&tick_probe(cache), &files);
-            }
-            let stamped = stamp_listing(listing)
+            let stamped = stamp_listing(cache, listing)
                 .map_err(|e| format!("node `{}` (op `{}`): output `{port}`: {e}", node.id, node.op.name()))?;
             // A stamp that cannot be stored only costs a rerun next time.
             let _ = cache.store(sk, node.op.name(), &node.id, None, &[(port.to_string(), &stamped, None)], 0);
