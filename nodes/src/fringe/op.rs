@@ -24,7 +24,7 @@ impl Op for FringeDecode {
          120 Hz). Colour from the texture image when `textures` is connected. No NaN or infinite coordinate leaves."
     }
     fn version(&self) -> u32 {
-        4
+        5
     }
     fn params(&self) -> Vec<ParamDecl> {
         let d = DecodeConfig::default();

@@ -2,26 +2,38 @@
 //! or the working-distance prior.
 //!
 //! Marker. Inside the cross the pattern has no fringe (B = 0, A kept), so the data
-//! modulation gamma = B / A drops to the noise level there while it stays high around
-//! it. The cross centre projects onto the epipolar line of the projector pixel
-//! (mu, mv): for each candidate distance q along the projector ray through (mu, mv)
-//! (sampled uniformly in 1/q so that successive candidates move about half a camera
-//! pixel), the cross is laid on the surface patch at that distance, assumed
-//! perpendicular to the projector axis, and projected into the camera: 20 samples on
-//! the arms and 8 in the quadrants between them. The score is
-//! `1 - max over the four arms of mean(arm gamma) / mean(quadrant gamma)`: all four
-//! arms must be dark, where a dark line or edge darkens at most two. An arm sample takes
-//! the lowest gamma of the four pixels around it (the arms are only ~2 camera pixels
-//! wide) and counts only where the pixel is lit (offset above the mask's threshold):
-//! shadow and background carry no fringe either and must not pass for an arm (before
-//! this rule the search locked onto the background at the image edge on every synthetic
-//! face). Quadrant samples count only on the phase mask's valid pixels. The
-//! best-scoring candidate is the marker if its score reaches `min_contrast` and its
-//! quadrants carry fringe. Its absolute phase is `2 pi mu / period`. The unwrapped
-//! relative phase of the group that surrounds the centre is fitted by a plane
-//! (least squares over the group's pixels within the cross's radius) and evaluated at
-//! the centre; the group's order is the integer that maps that value onto
-//! `2 pi mu / period`.
+//! modulation gamma = B / A drops to the noise level there while the offset stays that
+//! of the lit surface around it. The cross centre projects onto the epipolar line of
+//! the projector pixel (mu, mv): for each candidate distance q along the projector ray
+//! through (mu, mv) (sampled uniformly in 1/q so that successive candidates move about
+//! half a camera pixel), the cross is laid on a patch at that distance facing the
+//! projector and projected into the camera, giving sample positions on its four arms
+//! and in the quadrants between them. Real faces bend that template, so it is used
+//! loosely (see [`MarkerSearch::scores`]):
+//! - the horizontal arms lie on the epipolar line whatever the surface, but a slanted
+//!   surface shortens them: only their inner half is sampled;
+//! - the vertical arm is the projector column mu, whose image leans sideways where the
+//!   surface slopes up or down (nose bridge, upper lip): each of its samples searches a
+//!   row window that widens with the distance from the centre;
+//! - "lit" is judged against the quadrants' offset: shadow (ambient light only) and
+//!   background carry no fringe either and must not pass for an arm (an absolute
+//!   threshold let a nose's shadow pass, and the search took a shadow edge for the
+//!   cross on a third of the frames of one synthetic subject); an arm sample whose lit
+//!   pixels are bright but that touches shadow is unobserved, and one arm may be
+//!   unobserved (a nostril's shadow swallows the lower arm);
+//! - an arm's darkness is the mean of its darker half of samples: an arm narrower than
+//!   a pixel falls between pixel centres in some rows.
+//!
+//! The score is `1 - darkest-half mean of the brightest arm / quadrant gamma`. Every
+//! local maximum reaching `min_contrast` is a candidate, moved along the line to where
+//! the vertical arm's dark pixels cross it. Candidates are then checked, best first,
+//! against the marker's known phase: the vertical arm runs along projector column mu,
+//! so in each of its rows the unwrapped phase of the surrounding group, interpolated
+//! across the dark run, must equal `2 pi mu / period` up to a whole number of periods.
+//! The median over the rows fixes the group's order; a candidate whose remainder
+//! exceeds `max_phase_residual` is not the cross (the true one agreed within 0.27 rad on
+//! every frame of the synthetic faces). No candidate passing leaves the groups
+//! unresolved (dropped, or placed by the prior when asked).
 //!
 //! Prior. For a group without marker, every order that keeps its phase inside the
 //! projector is tried; the one whose triangulated median depth (over up to 256 pixels of
@@ -33,6 +45,7 @@
 
 use std::f64::consts::TAU;
 
+use super::phase::PhaseMap;
 use super::spatial::{Groups, NO_GROUP};
 use super::triangulate::Triangulator;
 use crate::rig::{Camera, Marker, Projector};
@@ -51,8 +64,21 @@ pub struct MarkerParams {
     /// Smallest mean data modulation in the quadrants (there must be fringe around the
     /// cross). Default 0.15, as the mask's `min_gamma`.
     pub min_quadrant_gamma: f32,
-    /// Fewest group pixels needed around the centre to fit the phase plane. Default 12.
+    /// Fewest rows of the vertical arm with the group on both sides, from which the
+    /// marker's group phase is read. Default 3.
     pub min_support: usize,
+    /// An arm pixel counts as lit when its offset A is at least this fraction of the
+    /// mean offset in the quadrants around it. Default 0.5: the cross keeps the offset,
+    /// shadow keeps about a fifteenth of it (ambient light only).
+    pub lit_ratio: f32,
+    /// Candidates tried, best score first. Default 8.
+    pub max_candidates: usize,
+    /// Largest accepted difference (radians) between the marker's known phase and the
+    /// fringe phase its group has along the vertical arm, modulo 2 pi. Default 0.6
+    /// (about 1.4 camera pixels across the fringes with the default rig): the true
+    /// cross agreed within 0.27 on every frame of the synthetic faces, a false one
+    /// lands anywhere in (-pi, pi].
+    pub max_phase_residual: f64,
 }
 
 impl Default for MarkerParams {
@@ -62,7 +88,10 @@ impl Default for MarkerParams {
             step_px: 0.5,
             min_contrast: 0.4,
             min_quadrant_gamma: 0.15,
-            min_support: 12,
+            min_support: 3,
+            lit_ratio: 0.5,
+            max_candidates: 8,
+            max_phase_residual: 0.6,
         }
     }
 }
@@ -79,6 +108,13 @@ pub struct MarkerHit {
     /// Camera-image length of half an arm at this candidate, pixels (the radius used
     /// for the phase-plane fit).
     pub radius: f64,
+    /// Marker phase minus the phase its group's plane fit gives at the centre, after
+    /// removing the order, radians (NaN until [`MarkerSearch::group_order`] ran).
+    pub phase_residual: f64,
+    /// The candidate, and the darkness and lit thresholds its quadrants gave.
+    candidate: usize,
+    dark: f32,
+    lit: f32,
 }
 
 #[derive(Clone, Debug)]
@@ -87,8 +123,11 @@ struct Candidate {
     depth: f64,
     /// Camera length of half an arm, pixels.
     radius: f64,
-    /// 20 arm samples then 8 quadrant samples, camera pixel coordinates.
-    samples: Vec<[f32; 2]>,
+    /// Arm samples (camera pixel position, half width of the search window across
+    /// the arm, pixels), per arm: left, right (along the epipolar line), up, down.
+    arms: [Vec<([f32; 2], f32)>; 4],
+    /// Quadrant samples between the arms, camera pixel coordinates.
+    quads: Vec<[f32; 2]>,
 }
 
 /// Precomputed candidates of the cross along its epipolar line.
@@ -101,7 +140,15 @@ pub struct MarkerSearch {
     height: usize,
 }
 
-const ARM_SAMPLES: usize = 20;
+/// Sample positions along the horizontal arms (fractions of the half arm): the inner
+/// part only, as a surface slanted about the vertical shortens the arm's image.
+const ALONG: [f64; 4] = [0.15, 0.25, 0.35, 0.45];
+/// Along the vertical arms: clear of the horizontal arm (about 2 camera pixels thick).
+const ACROSS: [f64; 4] = [0.35, 0.45, 0.55, 0.7];
+/// How far (camera pixels per pixel of height) the vertical arm's image may lean from
+/// the upright of a surface facing the projector: a surface slanted about the
+/// horizontal (nose bridge, upper lip) bends it sideways.
+const LEAN: f64 = 0.6;
 
 fn projector_point(pr: &Projector, uv: [f64; 2], q: f64) -> [f64; 3] {
     // Projector-frame point at depth q, mapped back with X_c = R^T (X_p - t).
@@ -134,41 +181,49 @@ impl MarkerSearch {
         let len = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
         let n = ((len / params.step_px).ceil() as usize).clamp(2, 40_000);
         let h = marker.arm / 2.0;
-        let mut offsets: Vec<[f64; 2]> = Vec::with_capacity(28);
-        for &f in &[0.2, 0.35, 0.5, 0.65, 0.8] {
-            for &s in &[-1.0, 1.0] {
-                offsets.push([s * f * h, 0.0]);
-                offsets.push([0.0, s * f * h]);
-            }
-        }
-        for &f in &[0.3, 0.6] {
-            for &(su, sv) in &[(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)] {
-                offsets.push([su * f * h, sv * f * h]);
-            }
-        }
         let (w, hgt) = (camera.width as f64, camera.height as f64);
+        let inside = |s: [f64; 2], m: f64| s[0] >= m && s[1] >= m && s[0] <= w - 2.0 - m && s[1] <= hgt - 2.0 - m;
         let mut candidates = Vec::new();
-        for i in 0..n {
+        'cand: for i in 0..n {
             let inv = 1.0 / q0 + (1.0 / q1 - 1.0 / q0) * i as f64 / (n - 1) as f64;
             let q = 1.0 / inv;
             let Some(cc) = cam_at(q) else { continue };
-            let mut samples = Vec::with_capacity(offsets.len());
-            let mut inside = cc[0] >= 1.0 && cc[1] >= 1.0 && cc[0] <= w - 2.0 && cc[1] <= hgt - 2.0;
-            for o in &offsets {
-                match camera.project(projector_point(projector, [c[0] + o[0], c[1] + o[1]], q)) {
-                    Some(s) if s[0] >= 0.0 && s[1] >= 0.0 && s[0] <= w - 2.0 && s[1] <= hgt - 2.0 => {
-                        samples.push([s[0] as f32, s[1] as f32]);
-                    }
-                    _ => inside = false,
-                }
-            }
-            if !inside {
+            if !inside(cc, 1.0) {
                 continue;
             }
+            let at = |o: [f64; 2]| camera.project(projector_point(projector, [c[0] + o[0], c[1] + o[1]], q));
             // Camera extent of a half arm at this candidate.
-            let tip = samples[18]; // offset (+0.8 h, 0)
-            let r = (((tip[0] - cc[0] as f32).powi(2) + (tip[1] - cc[1] as f32).powi(2)).sqrt() as f64) / 0.8;
-            candidates.push(Candidate { centre: [cc[0] as f32, cc[1] as f32], depth: q, radius: r.max(4.0), samples });
+            let Some(tip) = at([h, 0.0]) else { continue };
+            let r = ((tip[0] - cc[0]).powi(2) + (tip[1] - cc[1]).powi(2)).sqrt();
+            let mut arms: [Vec<([f32; 2], f32)>; 4] = Default::default();
+            for (a, (du, dv)) in [(-1.0, 0.0), (1.0, 0.0), (0.0, -1.0), (0.0, 1.0)].into_iter().enumerate() {
+                let fr: &[f64] = if dv == 0.0 { &ALONG } else { &ACROSS };
+                for &f in fr {
+                    let Some(s) = at([du * f * h, dv * f * h]) else { continue 'cand };
+                    let win = if dv == 0.0 { 0.0 } else { 1.0 + LEAN * f * r };
+                    if !inside(s, win + 1.0) {
+                        continue 'cand;
+                    }
+                    arms[a].push(([s[0] as f32, s[1] as f32], win as f32));
+                }
+            }
+            let mut quads = Vec::with_capacity(8);
+            for &f in &[0.45, 0.7] {
+                for &(su, sv) in &[(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)] {
+                    let Some(s) = at([su * f * h, sv * f * h]) else { continue 'cand };
+                    if !inside(s, 0.0) {
+                        continue 'cand;
+                    }
+                    quads.push([s[0] as f32, s[1] as f32]);
+                }
+            }
+            candidates.push(Candidate {
+                centre: [cc[0] as f32, cc[1] as f32],
+                depth: q,
+                radius: r.max(4.0),
+                arms,
+                quads,
+            });
         }
         if candidates.is_empty() {
             return None;
@@ -192,173 +247,341 @@ impl MarkerSearch {
         self.candidates.is_empty()
     }
 
+    /// Camera position and projector depth of candidate `i`.
+    pub fn candidate(&self, i: usize) -> ([f64; 2], f64) {
+        let c = &self.candidates[i];
+        ([c.centre[0] as f64, c.centre[1] as f64], c.depth)
+    }
+
     /// Absolute phase of the cross centre, `2 pi mu / period`.
     pub fn centre_phase(&self) -> f64 {
         TAU * self.marker.center[0] / self.period
     }
 
-    /// Finds the cross in two data-modulation maps (row-major): `arm_gamma` is B / A
-    /// where the pixel is lit (offset A above the mask's threshold) and large where it
-    /// is not, so shadow and background, which carry no fringe either, can never look
-    /// like an arm; `quad_gamma` is B / A on the phase mask's valid pixels and 0
-    /// elsewhere, so the quadrants must carry real fringe.
-    pub fn find(&self, arm_gamma: &[f32], quad_gamma: &[f32], params: &MarkerParams) -> Option<MarkerHit> {
-        let w = self.width;
-        if arm_gamma.len() != w * self.height || quad_gamma.len() != arm_gamma.len() {
-            return None;
+    /// Contrast score of every candidate (`NEG_INFINITY` where it cannot be judged),
+    /// from the fringe modulation B, the offset A and the phase mask (row-major).
+    ///
+    /// Quadrant samples count where the four pixels around them are valid; there must
+    /// be at least half of them. Their mean offset `A_q` sets what "lit" means for the
+    /// arms: inside the cross the pattern keeps its offset, so an arm pixel is lit like
+    /// its surroundings, while shadow (ambient light only, about a fifteenth of it) and
+    /// background are not; such pixels carry no fringe either and must not pass for an
+    /// arm. An arm sample takes the lowest data modulation B / A of those of its four
+    /// pixels whose offset is at least `lit_ratio x A_q` (the arms are only ~2 camera
+    /// pixels wide) and is unobserved when none is; each arm needs two observed samples
+    /// of five.
+    pub fn scores(&self, modulation: &[f32], offset: &[f32], valid: &[bool], params: &MarkerParams) -> Vec<f32> {
+        let n = self.width * self.height;
+        if modulation.len() != n || offset.len() != n || valid.len() != n {
+            return vec![f32::NEG_INFINITY; self.candidates.len()];
         }
-        let at = |gamma: &[f32], x: f32, y: f32| -> (f32, f32) {
-            // Bilinear value and the minimum of the four pixels.
-            let (i, j) = (x.floor() as usize, y.floor() as usize);
-            let (fx, fy) = (x - i as f32, y - j as f32);
-            let p = j * w + i;
-            let (g00, g10, g01, g11) = (gamma[p], gamma[p + 1], gamma[p + w], gamma[p + w + 1]);
-            let bil = g00 * (1.0 - fx) * (1.0 - fy) + g10 * fx * (1.0 - fy) + g01 * (1.0 - fx) * fy + g11 * fx * fy;
-            (bil, g00.min(g10).min(g01).min(g11))
+        self.candidates.iter().map(|c| self.judge(c, modulation, offset, valid, params, false).0).collect()
+    }
+
+    /// Score of one candidate and, with `locate`, the camera column where its vertical
+    /// arm crosses the epipolar line (see [`MarkerSearch::scores`]), then the darkness
+    /// threshold (half the quadrants' data modulation) and the lit threshold.
+    fn judge(
+        &self,
+        c: &Candidate,
+        modulation: &[f32],
+        offset: &[f32],
+        valid: &[bool],
+        params: &MarkerParams,
+        locate: bool,
+    ) -> (f32, Option<f64>, f32, f32) {
+        let w = self.width;
+        let gamma = |p: usize| {
+            let a = offset[p];
+            if a > 0.0 {
+                modulation[p] / a
+            } else {
+                0.0
+            }
         };
-        let scores: Vec<f32> = self
-            .candidates
-            .iter()
-            .map(|c| {
-                // Per arm (samples alternate: left, down, right, up, ...): the cross
-                // needs all four arms dark, a dark line or edge darkens at most two.
-                let mut arms = [0f32; 4];
-                for (k, s) in c.samples[..ARM_SAMPLES].iter().enumerate() {
-                    arms[k % 4] += at(arm_gamma, s[0], s[1]).1;
+        let corners = |s: &[f32; 2]| {
+            let p = s[1].floor() as usize * w + s[0].floor() as usize;
+            [p, p + 1, p + w, p + w + 1]
+        };
+        let (mut quad_g, mut quad_a, mut nq) = (0f32, 0f32, 0usize);
+        for s in &c.quads {
+            let q = corners(s);
+            if q.iter().all(|&p| valid[p]) {
+                let (fx, fy) = (s[0] - s[0].floor(), s[1] - s[1].floor());
+                let wts = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
+                for (&p, &wt) in q.iter().zip(&wts) {
+                    quad_g += wt * gamma(p);
+                    quad_a += wt * offset[p];
                 }
-                let arm = arms.iter().cloned().fold(0f32, f32::max) * 4.0;
-                let mut quad = 0f32;
-                for s in &c.samples[ARM_SAMPLES..] {
-                    quad += at(quad_gamma, s[0], s[1]).0;
-                }
-                let arm = arm / ARM_SAMPLES as f32;
-                let quad = quad / (c.samples.len() - ARM_SAMPLES) as f32;
-                let score = 1.0 - arm / quad;
-                if quad >= params.min_quadrant_gamma && score.is_finite() {
-                    score
-                } else {
-                    f32::NEG_INFINITY
-                }
-            })
-            .collect();
-        let mut best: Option<(f32, usize)> = None;
-        for (ci, &score) in scores.iter().enumerate() {
-            if score > f32::NEG_INFINITY && best.is_none_or(|(b, _)| score > b) {
-                best = Some((score, ci));
+                nq += 1;
             }
         }
-        let (score, ci) = best?;
-        if score < params.min_contrast {
-            return None;
+        if nq * 8 < c.quads.len() * 3 {
+            return (f32::NEG_INFINITY, None, 0.0, 0.0);
         }
-        // The score has a plateau about the width of the arms (the horizontal arm runs
-        // along the epipolar line): take the middle of the run of near-best scores.
-        let near = score - 0.02;
-        let mut lo = ci;
-        while lo > 0 && scores[lo - 1] >= near {
-            lo -= 1;
+        let (quad_g, quad_a) = (quad_g / nq as f32, quad_a / nq as f32);
+        if quad_g.is_nan() || quad_g < params.min_quadrant_gamma {
+            return (f32::NEG_INFINITY, None, 0.0, 0.0);
         }
-        let mut hi = ci;
-        while hi + 1 < scores.len() && scores[hi + 1] >= near {
-            hi += 1;
+        let lit = params.lit_ratio * quad_a;
+        // Darkest lit pixel of a sample: among the four around it on the
+        // horizontal arms, along a row window across the vertical ones. A sample
+        // is unobserved (infinite) when it has no lit pixel, or when its lit
+        // pixels are not dark but some pixel is unlit: the arm may lie in that
+        // shadow.
+        let judge = |pix: &mut dyn Iterator<Item = usize>| -> f32 {
+            let (mut low, mut unlit) = (f32::INFINITY, false);
+            for p in pix {
+                if offset[p] >= lit {
+                    low = low.min(gamma(p));
+                } else {
+                    unlit = true;
+                }
+            }
+            if unlit && low > 0.5 * quad_g {
+                f32::INFINITY
+            } else {
+                low
+            }
+        };
+        let sample = |s: &[f32; 2], win: f32| -> f32 {
+            if win == 0.0 {
+                return judge(&mut corners(s).into_iter());
+            }
+            let row = s[1].round() as usize * w;
+            let (x0, x1) = ((s[0] - win).round() as usize, (s[0] + win).round() as usize);
+            judge(&mut (x0..=x1).map(|x| row + x))
+        };
+        // Every arm must be dark where it is lit; one arm may be unobserved
+        // (in shadow), none may be bright. A dark line or edge darkens at
+        // most two arms.
+        let mut worst = 0f32;
+        let mut unobserved = 0;
+        for arm in &c.arms {
+            let mut vals = [f32::INFINITY; 4];
+            let mut seen = 0;
+            for (s, win) in arm {
+                let g = sample(s, *win);
+                if g.is_finite() && seen < vals.len() {
+                    vals[seen] = g;
+                    seen += 1;
+                }
+            }
+            if seen < 2 {
+                unobserved += 1;
+                continue;
+            }
+            // The darker half (at least two): an arm narrower than a pixel on a surface
+            // slanted away from the projector falls between pixel centres in some rows.
+            let vals = &mut vals[..seen];
+            vals.sort_by(|a, b| a.total_cmp(b));
+            let keep = seen.div_ceil(2).max(2);
+            worst = worst.max(vals[..keep].iter().sum::<f32>() / keep as f32);
         }
-        let ci = (lo + hi) / 2;
-        let c = &self.candidates[ci];
-        Some(MarkerHit {
-            camera_uv: [c.centre[0] as f64, c.centre[1] as f64],
-            depth: c.depth,
-            contrast: score,
-            radius: c.radius,
-        })
+        if unobserved > 1 {
+            return (f32::NEG_INFINITY, None, 0.0, 0.0);
+        }
+        let score = 1.0 - worst / quad_g;
+        if !score.is_finite() {
+            return (f32::NEG_INFINITY, None, 0.0, 0.0);
+        }
+        if !locate {
+            return (score, None, 0.5 * quad_g, lit);
+        }
+        // Where the vertical arm crosses the epipolar line: the centroid of the
+        // dark lit pixels in each vertical sample's window, weighted by their
+        // darkness, then a least-squares line x = a + b (y - y_centre).
+        let dark = 0.5 * quad_g;
+        let (mut sw, mut sy, mut sx, mut syy, mut sxy) = (0f64, 0f64, 0f64, 0f64, 0f64);
+        let mut rows = 0;
+        for arm in &c.arms[2..] {
+            for (smp, win) in arm {
+                let row = smp[1].round() as usize;
+                let (x0, x1) = ((smp[0] - win).round() as usize, (smp[0] + win).round() as usize);
+                let (mut wsum, mut xsum) = (0f64, 0f64);
+                for x in x0..=x1 {
+                    let p = row * w + x;
+                    let g = gamma(p);
+                    if offset[p] >= lit && g < dark {
+                        wsum += (dark - g) as f64;
+                        xsum += (dark - g) as f64 * x as f64;
+                    }
+                }
+                if wsum > 0.0 {
+                    let (x, y) = (xsum / wsum, row as f64 - c.centre[1] as f64);
+                    sw += 1.0;
+                    sy += y;
+                    sx += x;
+                    syy += y * y;
+                    sxy += x * y;
+                    rows += 1;
+                }
+            }
+        }
+        if rows < 2 {
+            return (score, None, 0.5 * quad_g, lit);
+        }
+        let det = sw * syy - sy * sy;
+        let a = if det.abs() > 1e-9 { (syy * sx - sy * sxy) / det } else { sx / sw };
+        (score, Some(a), dark, lit)
+    }
+
+    /// Candidate crosses, best first: the middle of every run of scores within 0.02 of
+    /// a local maximum that reaches `min_contrast` (the score has a plateau about the
+    /// width of the arms, as the horizontal arm runs along the epipolar line), at most
+    /// `max_candidates` of them. The caller keeps the first whose phase agrees with the
+    /// marker's (see [`MarkerSearch::group_order`]).
+    pub fn find(&self, modulation: &[f32], offset: &[f32], valid: &[bool], params: &MarkerParams) -> Vec<MarkerHit> {
+        let scores = self.scores(modulation, offset, valid, params);
+        let mut peaks: Vec<(f32, usize)> = Vec::new();
+        let mut i = 0;
+        while i < scores.len() {
+            let s = scores[i];
+            let is_peak = s >= params.min_contrast
+                && (i == 0 || scores[i - 1] <= s)
+                && (i + 1 == scores.len() || scores[i + 1] <= s);
+            if !is_peak {
+                i += 1;
+                continue;
+            }
+            let near = s - 0.02;
+            let mut lo = i;
+            while lo > 0 && scores[lo - 1] >= near {
+                lo -= 1;
+            }
+            let mut hi = i;
+            while hi + 1 < scores.len() && scores[hi + 1] >= near {
+                hi += 1;
+            }
+            peaks.push((s, (lo + hi) / 2));
+            i = hi + 1;
+        }
+        peaks.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        peaks.dedup_by_key(|p| p.1);
+        peaks
+            .into_iter()
+            .take(params.max_candidates)
+            .map(|(score, ci)| {
+                // Move to where the vertical arm crosses the line: the score's plateau
+                // is as wide as the arms' search windows, the crossing is sharp.
+                let (_, crossing, dark, lit) =
+                    self.judge(&self.candidates[ci], modulation, offset, valid, params, true);
+                let ci = match crossing {
+                    Some(u) => {
+                        let (lo, hi) = (ci.saturating_sub(64), (ci + 64).min(self.candidates.len() - 1));
+                        (lo..=hi)
+                            .min_by(|&a, &b| {
+                                let da = (self.candidates[a].centre[0] as f64 - u).abs();
+                                let db = (self.candidates[b].centre[0] as f64 - u).abs();
+                                da.total_cmp(&db).then(a.cmp(&b))
+                            })
+                            .unwrap_or(ci)
+                    }
+                    None => ci,
+                };
+                let c = &self.candidates[ci];
+                MarkerHit {
+                    camera_uv: [c.centre[0] as f64, c.centre[1] as f64],
+                    depth: c.depth,
+                    contrast: score,
+                    radius: c.radius,
+                    phase_residual: f64::NAN,
+                    candidate: ci,
+                    dark,
+                    lit,
+                }
+            })
+            .collect()
     }
 
     /// Order offset (multiple of 2 pi to add to the group's relative order) for the
-    /// group around the cross centre: `(group label, offset)`, or `None` when too few
-    /// group pixels surround the centre.
+    /// group around the cross: `(group label, offset, residual)`.
+    ///
+    /// The vertical arm is the projector column `mu` itself, so the fringe phase along
+    /// its middle is the marker's phase. In every row of the arm's samples (clear of the
+    /// horizontal arm) the arm's camera position is the darkness-weighted centroid of its
+    /// dark lit pixels, and the group's unwrapped phase there is interpolated linearly
+    /// between the nearest group pixels left and right of the dark run (at most 3 pixels
+    /// beyond it). The median over the rows of the group most of them touch gives the
+    /// order; the residual is the marker phase minus that median after removing the
+    /// order (radians, in [-pi, pi]). `None` when fewer than `min_support` rows give a
+    /// value.
     pub fn group_order(
         &self,
         hit: &MarkerHit,
-        phase: &[f32],
+        map: &PhaseMap,
         groups: &Groups,
         params: &MarkerParams,
-    ) -> Option<(u32, i32)> {
+    ) -> Option<(u32, i32, f64)> {
         let w = groups.width;
-        let h = groups.height;
-        let [cu, cv] = hit.camera_uv;
-        let r = hit.radius;
-        let (i0, i1) = ((cu - r).floor().max(0.0) as usize, ((cu + r).ceil() as usize).min(w - 1));
-        let (j0, j1) = ((cv - r).floor().max(0.0) as usize, ((cv + r).ceil() as usize).min(h - 1));
-        // Majority group (ties: lower label).
-        let mut counts: Vec<(u32, usize)> = Vec::new();
-        for j in j0..=j1 {
-            for i in i0..=i1 {
-                let (du, dv) = (i as f64 - cu, j as f64 - cv);
-                if du * du + dv * dv > r * r {
-                    continue;
-                }
-                let l = groups.label[j * w + i];
-                if l == NO_GROUP {
-                    continue;
-                }
-                match counts.iter_mut().find(|(g, _)| *g == l) {
-                    Some(e) => e.1 += 1,
-                    None => counts.push((l, 1)),
-                }
-            }
-        }
-        counts.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
-        let &(label, n) = counts.first()?;
-        if n < params.min_support.max(3) {
+        let c = self.candidates.get(hit.candidate)?;
+        if map.phase.len() != w * groups.height || groups.label.len() != map.phase.len() {
             return None;
         }
-        // Least-squares plane a + b du + c dv of the relative unwrapped phase.
-        let mut m = [[0f64; 3]; 3];
-        let mut rhs = [0f64; 3];
-        for j in j0..=j1 {
-            for i in i0..=i1 {
-                let (du, dv) = (i as f64 - cu, j as f64 - cv);
-                let p = j * w + i;
-                if du * du + dv * dv > r * r || groups.label[p] != label {
-                    continue;
-                }
-                let y = phase[p] as f64 + TAU * groups.order[p] as f64;
-                let x = [1.0, du, dv];
-                for a in 0..3 {
-                    rhs[a] += x[a] * y;
-                    for b in 0..3 {
-                        m[a][b] += x[a] * x[b];
-                    }
+        let gamma = |p: usize| {
+            let a = map.offset[p];
+            if a > 0.0 {
+                map.modulation[p] / a
+            } else {
+                0.0
+            }
+        };
+        let dark = |p: usize| map.offset[p] >= hit.lit && gamma(p) < hit.dark;
+        let unwrapped = |p: usize| map.phase[p] as f64 + TAU * groups.order[p] as f64;
+        let mut rows: Vec<(u32, f64)> = Vec::new();
+        for (smp, win) in c.arms[2..].iter().flatten() {
+            let row = smp[1].round() as usize * w;
+            let (x0, x1) = ((smp[0] - win).round() as usize, (smp[0] + win).round() as usize);
+            let (mut wsum, mut xsum, mut xl, mut xr) = (0f64, 0f64, usize::MAX, 0usize);
+            for x in x0..=x1 {
+                if dark(row + x) {
+                    let d = (hit.dark - gamma(row + x)) as f64;
+                    wsum += d;
+                    xsum += d * x as f64;
+                    xl = xl.min(x);
+                    xr = xr.max(x);
                 }
             }
+            if wsum <= 0.0 {
+                continue;
+            }
+            let xa = xsum / wsum;
+            let left = (1..=3).map(|d| xl.checked_sub(d)).find_map(|x| {
+                let x = x?;
+                (groups.label[row + x] != NO_GROUP).then_some(x)
+            });
+            let right = (1..=3).map(|d| xr + d).filter(|&x| x < w).find(|&x| groups.label[row + x] != NO_GROUP);
+            let (Some(il), Some(ir)) = (left, right) else { continue };
+            let (pl, pr) = (row + il, row + ir);
+            if groups.label[pl] != groups.label[pr] {
+                continue;
+            }
+            let (fl, fr) = (unwrapped(pl), unwrapped(pr));
+            rows.push((groups.label[pl], fl + (fr - fl) * (xa - il as f64) / (ir - il) as f64));
         }
-        let a0 = solve3(m, rhs)?[0];
-        let k = ((self.centre_phase() - a0) / TAU).round();
+        // The group most rows touch (ties: lower label).
+        let mut labels: Vec<u32> = rows.iter().map(|r| r.0).collect();
+        labels.sort_unstable();
+        let mut best: Option<(usize, u32)> = None;
+        for chunk in labels.chunk_by(|a, b| a == b) {
+            if best.is_none_or(|(n, _)| chunk.len() > n) {
+                best = Some((chunk.len(), chunk[0]));
+            }
+        }
+        let (n, label) = best?;
+        if n < params.min_support.max(1) {
+            return None;
+        }
+        let mut vals: Vec<f64> = rows.iter().filter(|r| r.0 == label).map(|r| r.1).collect();
+        vals.sort_by(|a, b| a.total_cmp(b));
+        let med = if n % 2 == 1 { vals[n / 2] } else { 0.5 * (vals[n / 2 - 1] + vals[n / 2]) };
+        let k = ((self.centre_phase() - med) / TAU).round();
         if !k.is_finite() || k.abs() > 1e7 {
             return None;
         }
-        Some((label, k as i32))
+        let residual = self.centre_phase() - med - TAU * k;
+        Some((label, k as i32, residual))
     }
-}
-
-/// Solves a 3x3 system by Cramer's rule; `None` when singular.
-fn solve3(m: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
-    let det = |m: &[[f64; 3]; 3]| {
-        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
-            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
-    };
-    let d = det(&m);
-    if d.is_nan() || d.abs() <= 1e-9 {
-        return None;
-    }
-    let mut out = [0.0; 3];
-    for (k, o) in out.iter_mut().enumerate() {
-        let mut mk = m;
-        for r in 0..3 {
-            mk[r][k] = b[r];
-        }
-        *o = det(&mk) / d;
-    }
-    Some(out)
 }
 
 /// Order offset of `label` from the working-distance prior (see the module docs), or

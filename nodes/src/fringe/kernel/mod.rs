@@ -425,27 +425,18 @@ impl Decoder {
         let mut offset: Vec<Option<i32>> = vec![None; g.sizes.len()];
         let set = &self.rig.fringes[s];
         if let Some(search) = &self.search[s] {
-            // Arms: lit pixels without fringe (unlit ones get a large value, they are
-            // shadow or background). Quadrants: valid fringe pixels only.
-            let (arm_gamma, quad_gamma): (Vec<f32>, Vec<f32>) = (0..w * h)
-                .into_par_iter()
-                .with_min_len(4096)
-                .map(|i| {
-                    let a = m.offset[i];
-                    if a >= self.cfg.mask.min_offset && a > 0.0 {
-                        let g = (m.modulation[i] / a).min(4.0);
-                        (g, if m.mask[i] { g } else { 0.0 })
-                    } else {
-                        (4.0, 0.0)
-                    }
-                })
-                .unzip();
-            if let Some(hit) = search.find(&arm_gamma, &quad_gamma, &self.cfg.marker) {
-                if let Some((label, k)) = search.group_order(&hit, &m.phase, &g, &self.cfg.marker) {
+            // The best-scoring candidate whose group phase agrees with the marker's.
+            for mut hit in search.find(&m.modulation, &m.offset, &m.mask, &self.cfg.marker) {
+                let Some((label, k, residual)) = search.group_order(&hit, m, &g, &self.cfg.marker) else {
+                    continue;
+                };
+                hit.phase_residual = residual;
+                if residual.abs() <= self.cfg.marker.max_phase_residual {
                     offset[label as usize] = Some(k);
                     stats.groups_marker = 1;
+                    stats.marker = Some(hit);
+                    break;
                 }
-                stats.marker = Some(hit);
             }
         }
         let use_prior = set.marker.is_none() || self.cfg.unresolved == Unresolved::Prior;

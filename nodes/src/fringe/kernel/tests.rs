@@ -292,3 +292,80 @@ fn eval_depth_on_a_decoded_sphere() {
     assert!(rep.completeness.unwrap() > 0.97, "{rep:?}");
     assert_eq!(rep.outside_mask, Some(0));
 }
+
+/// Paints a plus sign of arm `half` and thickness `thick` camera pixels centred at
+/// `(cu, cv)` into the P images of a window with `f(pixel, values)`.
+fn paint_plus(
+    ims: &mut [Vec<u16>],
+    w: usize,
+    (cu, cv): (usize, usize),
+    half: usize,
+    thick: usize,
+    f: impl Fn(&mut [u16]),
+) {
+    let t = thick as isize / 2;
+    for j in cv - half..=cv + half {
+        for i in cu - half..=cu + half {
+            let (di, dj) = (i as isize - cu as isize, j as isize - cv as isize);
+            if di.abs() <= t || dj.abs() <= t {
+                let p = j * w + i;
+                let mut v: Vec<u16> = ims.iter().map(|im| im[p]).collect();
+                f(&mut v);
+                for (im, x) in ims.iter_mut().zip(v) {
+                    im[p] = x;
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn marker_search_rejects_shadow_and_out_of_phase_decoys() {
+    // Two decoys on the marker's epipolar line: a plus-shaped shadow (ambient light only: the old test took any pixel above the
+    // background level as lit) and a lit plus without fringe (B = 0, offset kept, as
+    // the marker itself) where the fringe phase is half a period away from the
+    // marker's. The search must keep the true cross and the order it gives.
+    let rig = Rig::default_synthetic();
+    let scene = Scene::new(sphere()).noisy();
+    let t = truth(&rig, &scene);
+    let mut ims = render(&rig, &scene, &t, 0, 3);
+    let w = rig.camera.width as usize;
+    let m = rig.fringes[0].marker.clone().unwrap();
+    let period = rig.fringes[0].period;
+    let x = rig.camera.project(super::absolute::tests_support::marker_point(&rig, &sphere())).unwrap();
+    let (cu, cv) = (x[0].round() as usize, x[1].round() as usize);
+    // Out of phase: the pixel of the row, 40-80 px to the left, whose projector column
+    // is farthest from mu modulo the period.
+    let off = |i: usize| {
+        let q = t.lit[cv * w + i].unwrap()[0];
+        let d = (q - m.center[0]).rem_euclid(period);
+        (d - period / 2.0).abs()
+    };
+    let fake = (cu - 80..=cu - 40).min_by(|&a, &b| off(a).total_cmp(&off(b))).unwrap();
+    assert!(off(fake) < 1.5, "no out-of-phase pixel found");
+    let ambient = (0.02 * rig.full_scale()).round() as u16;
+    paint_plus(&mut ims, w, (cu + 60, cv), 12, 3, |v| v.iter_mut().for_each(|x| *x = ambient));
+    paint_plus(&mut ims, w, (fake, cv), 12, 3, |v| {
+        let mean = (v.iter().map(|&x| x as u32).sum::<u32>() as f64 / v.len() as f64).round() as u16;
+        v.iter_mut().for_each(|x| *x = mean);
+    });
+    // The lit decoy is a candidate (its contrast passes) and only its phase gives it
+    // away; the shadow is no candidate at all.
+    let dec = Decoder::new(&rig, &DecodeConfig::default()).unwrap();
+    let map = dec.set_phase(&refs(&ims), 0, 0).unwrap();
+    let groups = spatial::unwrap_spatial(&map.phase, &map.mask, w, t.point.len() / w, &dec.cfg.spatial).unwrap();
+    let search = dec.search[0].as_ref().unwrap();
+    let hits = search.find(&map.modulation, &map.offset, &map.mask, &dec.cfg.marker);
+    let decoy = hits.iter().find(|h| (h.camera_uv[0] - fake as f64).abs() < 2.0).expect("the lit decoy is a candidate");
+    let (_, _, residual) = search.group_order(decoy, &map, &groups, &dec.cfg.marker).unwrap();
+    assert!(residual.abs() > 2.0, "decoy residual {residual}");
+    assert!(hits.iter().all(|h| (h.camera_uv[0] - (cu + 60) as f64).abs() > 4.0), "{hits:?}");
+    // With it, the true cross and its order.
+    let out = dec.decode(&refs(&ims), 0).unwrap();
+    assert_eq!(out.stats.groups_marker, 1, "{:?}", out.stats);
+    let hit = out.stats.marker.clone().unwrap();
+    assert!((hit.camera_uv[0] - x[0]).abs() < 1.5 && (hit.camera_uv[1] - x[1]).abs() < 1.0, "{x:?} vs {hit:?}");
+    assert!(hit.phase_residual.abs() < 0.3, "{hit:?}");
+    let (rms, mx, n) = errors(&out.points, &sphere());
+    assert!(n > 100_000 && rms <= 0.05 && mx < 1.0, "{n} points, rms {rms}, max {mx}");
+}
