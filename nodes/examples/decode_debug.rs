@@ -2,7 +2,10 @@
 //! the truth mesh of its middle image (an OBJ as `export.mesh` writes it): raw maps
 //! for a plotting script and a summary on stdout.
 //!
-//! Run: `cargo run --release -p faceflow-nodes --example decode_debug -- CAPTURE SUBJECT FRAME TRUTH.obj OUT`
+//! Run: `cargo run --release -p faceflow-nodes --example decode_debug -- CAPTURE SUBJECT FRAME TRUTH.obj OUT [temporal]`
+//!
+//! The maps below are of fringe set 0; the points and errors are those of the whole
+//! decode (spatial by default, temporal with the last argument).
 //!
 //! Files (little-endian, row-major, camera size): `gamma.f32` (B / A), `offset.f32`,
 //! `phase.f32` (wrapped), `mask.u8`, `label.u32` (spatial group, u32::MAX for none),
@@ -65,7 +68,10 @@ fn main() {
     let p = rig.patterns_per_block();
     let first = frame * p;
     let imgs: Vec<&[u16]> = (0..p).map(|k| sub.images[first + k].data.as_slice()).collect();
-    let cfg = DecodeConfig::default();
+    let mut cfg = DecodeConfig::default();
+    if a.get(6).map(|s| s.as_str()) == Some("temporal") {
+        cfg.unwrap = faceflow_nodes::fringe::kernel::UnwrapMethod::Temporal;
+    }
     let dec = Decoder::new(rig, &cfg).unwrap();
     let (w, h) = (rig.camera.width as usize, rig.camera.height as usize);
     let m = dec.set_phase(&imgs, first, 0).unwrap();
@@ -79,9 +85,12 @@ fn main() {
     write(&out.join("label.u32"), &g.label);
     write(&out.join("relorder.i32"), &g.order);
     let d = dec.decode(&imgs, first).unwrap();
-    let mk0 = rig.fringes[0].marker.clone().unwrap();
-    let search = MarkerSearch::new(&rig.camera, &rig.projector, &mk0, rig.fringes[0].period, &cfg.marker).unwrap();
-    for hit in search.find(&m.modulation, &m.offset, &m.mask, &cfg.marker) {
+    let search = rig.fringes[0]
+        .marker
+        .as_ref()
+        .and_then(|mk0| MarkerSearch::new(&rig.camera, &rig.projector, mk0, rig.fringes[0].period, &cfg.marker));
+    for hit in search.iter().flat_map(|s| s.find(&m.modulation, &m.offset, &m.mask, &cfg.marker)) {
+        let search = search.as_ref().unwrap();
         let go = search.group_order(&hit, &m, &g, &cfg.marker);
         println!(
             "  candidate uv ({:.1}, {:.1}) depth {:.1} contrast {:.3} order {:?}",
@@ -120,7 +129,11 @@ fn main() {
     }
     write(&out.join("xyz.f32"), &xyz);
     // Where the marker centre truly is: the projector ray through it meets the mesh.
-    let mk = rig.fringes[0].marker.clone().unwrap();
+    let mk = rig.fringes[0].marker.clone().unwrap_or(faceflow_nodes::rig::Marker {
+        center: [rig.projector.cx, rig.projector.cy],
+        arm: 40.0,
+        width: 3.0,
+    });
     let mut best: Option<(f64, [f64; 3])> = None;
     for f in &faces {
         let v: Vec<[f64; 3]> = f.iter().map(|&i| verts[i as usize]).collect();
@@ -146,7 +159,7 @@ fn main() {
         }
     }
     let truth_uv = best.and_then(|(_, x)| rig.camera.project(x));
-    if let Some(t) = truth_uv {
+    if let (Some(t), Some(search)) = (truth_uv, &search) {
         let sc = search.scores(&m.modulation, &m.offset, &m.mask, &cfg.marker);
         let mut near: Vec<(f64, f32)> = (0..search.len())
             .map(|i| (search.candidate(i).0[0] - t[0], sc[i]))
