@@ -64,6 +64,13 @@ pub fn table(cols: Vec<(&str, ArrayRef)>) -> RecordBatch {
     RecordBatch::try_new(schema(fields), cols.into_iter().map(|c| c.1).collect()).expect("columns agree")
 }
 
+/// A table from named columns, those named in `nullable` declared nullable (whether or
+/// not this table has nulls in them, so that every table of the port has one schema).
+pub fn table_nullable(cols: Vec<(&str, ArrayRef)>, nullable: &[&str]) -> RecordBatch {
+    let fields = cols.iter().map(|(n, a)| Field::new(*n, a.data_type().clone(), nullable.contains(n))).collect();
+    RecordBatch::try_new(schema(fields), cols.into_iter().map(|c| c.1).collect()).expect("columns agree")
+}
+
 /// One frame of one subject's mesh.
 pub struct MeshFrame<'a> {
     /// Subject.

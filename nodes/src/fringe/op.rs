@@ -24,7 +24,7 @@ impl Op for FringeDecode {
          120 Hz). Colour from the texture image when `textures` is connected. No NaN or infinite coordinate leaves."
     }
     fn version(&self) -> u32 {
-        5
+        6
     }
     fn params(&self) -> Vec<ParamDecl> {
         let d = DecodeConfig::default();
@@ -65,7 +65,7 @@ impl Op for FringeDecode {
                 "points",
                 "3-D points; extra columns `image` (the window's middle camera image) and, with textures, r, g, b",
             ),
-            PortDecl::new("stats", "table", "per 3-D frame: valid pixels, groups (marker, prior, dropped), points"),
+            PortDecl::new("stats", "table", "per 3-D frame: valid pixels, groups (marker, prior, dropped), points; the accepted cross marker's camera position, contrast and phase residual (rad), null when none"),
         ]
     }
     fn partition(&self) -> Partition {
@@ -156,6 +156,10 @@ impl Op for FringeDecode {
                     d.stats.groups_prior,
                     d.stats.groups_dropped,
                     pts.u.len(),
+                    d.stats
+                        .marker
+                        .as_ref()
+                        .map(|m| [m.camera_uv[0], m.camera_uv[1], m.contrast as f64, m.phase_residual]),
                 ));
             }
         }
@@ -268,7 +272,7 @@ struct Cols {
     image: Vec<u32>,
     rgb: Vec<[u8; 3]>,
     #[allow(clippy::type_complexity)]
-    stats: Vec<(String, u32, u32, usize, usize, usize, usize, usize, usize)>,
+    stats: Vec<StatsRow>,
 }
 
 impl Cols {
@@ -295,19 +299,38 @@ impl Cols {
             c.push(("b", u8s(2)));
         }
         let s = &self.stats;
-        let stats = io::table(vec![
-            ("subject", io::strings(s.iter().map(|x| x.0.as_str()))),
-            ("frame", io::u32s(s.iter().map(|x| x.1))),
-            ("first_image", io::u32s(s.iter().map(|x| x.2))),
-            ("valid_pixels", io::u32s(s.iter().map(|x| x.3 as u32))),
-            ("groups", io::u32s(s.iter().map(|x| x.4 as u32))),
-            ("groups_marker", io::u32s(s.iter().map(|x| x.5 as u32))),
-            ("groups_prior", io::u32s(s.iter().map(|x| x.6 as u32))),
-            ("groups_dropped", io::u32s(s.iter().map(|x| x.7 as u32))),
-            ("points", io::u32s(s.iter().map(|x| x.8 as u32))),
-        ]);
+        let stats = io::table_nullable(
+            vec![
+                ("subject", io::strings(s.iter().map(|x| x.0.as_str()))),
+                ("frame", io::u32s(s.iter().map(|x| x.1))),
+                ("first_image", io::u32s(s.iter().map(|x| x.2))),
+                ("valid_pixels", io::u32s(s.iter().map(|x| x.3 as u32))),
+                ("groups", io::u32s(s.iter().map(|x| x.4 as u32))),
+                ("groups_marker", io::u32s(s.iter().map(|x| x.5 as u32))),
+                ("groups_prior", io::u32s(s.iter().map(|x| x.6 as u32))),
+                ("groups_dropped", io::u32s(s.iter().map(|x| x.7 as u32))),
+                ("points", io::u32s(s.iter().map(|x| x.8 as u32))),
+                ("marker_u", marker_col(s, 0)),
+                ("marker_v", marker_col(s, 1)),
+                ("marker_contrast", marker_col(s, 2)),
+                ("marker_residual", marker_col(s, 3)),
+            ],
+            &["marker_u", "marker_v", "marker_contrast", "marker_residual"],
+        );
         Outputs::from([("points".into(), io::table(c)), ("stats".into(), stats)])
     }
+}
+
+/// One row of the stats table: subject, frame, first image, valid pixels, groups,
+/// marker / prior / dropped groups, points, accepted marker (u, v, contrast, residual).
+type StatsRow = (String, u32, u32, usize, usize, usize, usize, usize, usize, Option<[f64; 4]>);
+
+/// Column `k` of the accepted marker (u, v, contrast, phase residual) per 3-D frame,
+/// null where no cross was accepted.
+fn marker_col(s: &[StatsRow], k: usize) -> arrow_array::ArrayRef {
+    std::sync::Arc::new(arrow_array::Float64Array::from(
+        s.iter().map(|x| x.9.map(|m| m[k])).collect::<Vec<Option<f64>>>(),
+    ))
 }
 
 #[cfg(test)]

@@ -103,13 +103,13 @@ pub struct MarkerHit {
     pub camera_uv: [f64; 2],
     /// Distance of the candidate along the projector axis, mm.
     pub depth: f64,
-    /// Contrast score in [0, 1].
+    /// Contrast score, at most 1 (1 - arm / quadrant data modulation).
     pub contrast: f32,
-    /// Camera-image length of half an arm at this candidate, pixels (the radius used
-    /// for the phase-plane fit).
+    /// Camera-image length of half an arm at this candidate, pixels (for a surface
+    /// facing the projector).
     pub radius: f64,
-    /// Marker phase minus the phase its group's plane fit gives at the centre, after
-    /// removing the order, radians (NaN until [`MarkerSearch::group_order`] ran).
+    /// Marker phase minus its group's phase along the vertical arm, after removing the
+    /// order, radians (NaN until [`MarkerSearch::group_order`] ran).
     pub phase_residual: f64,
     /// The candidate, and the darkness and lit thresholds its quadrants gave.
     candidate: usize,
