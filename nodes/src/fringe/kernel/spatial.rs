@@ -369,6 +369,7 @@ pub fn unwrap_spatial(
     // edge a few places ahead are prefetched.
     const AHEAD: usize = 12;
     let mut node: Vec<u64> = (0..n as u64).map(|p| p << 32).collect();
+    let mut size: Vec<u32> = vec![1; n];
     let ends = |e: u64| -> (u32, u32) {
         let id = (e & 0xffff_ffff) as u32;
         let a = id >> 1;
@@ -389,10 +390,14 @@ pub fn unwrap_spatial(
         let j = if packed { ((e >> 32) & 3) as i32 - 1 } else { jump(phase[a as usize], phase[b as usize]) };
         // Order that puts b's root next to a: U(b) - U(a) in [-pi, pi].
         let m = ka - kb + j;
-        // Link by index: deterministic; path halving keeps the trees shallow.
-        if rb < ra {
+        // Link the smaller tree under the larger (ties by index): deterministic and
+        // shallow, with path halving.
+        let (sa, sb) = (size[ra as usize], size[rb as usize]);
+        if sb < sa || (sb == sa && rb < ra) {
+            size[ra as usize] = sa + sb;
             node[rb as usize] = ((ra as u64) << 32) | (m as u32 as u64);
         } else {
+            size[rb as usize] = sa + sb;
             node[ra as usize] = ((rb as u64) << 32) | ((-m) as u32 as u64);
         }
     }
