@@ -89,7 +89,7 @@ fn main() {
         .marker
         .as_ref()
         .and_then(|mk0| MarkerSearch::new(&rig.camera, &rig.projector, mk0, rig.fringes[0].period, &cfg.marker));
-    for hit in search.iter().flat_map(|s| s.find(&m.modulation, &m.offset, &m.mask, &cfg.marker)) {
+    for hit in search.iter().flat_map(|s| s.find(&m, &cfg.marker)) {
         let search = search.as_ref().unwrap();
         let go = search.group_order(&hit, &m, &g, &cfg.marker);
         println!(
@@ -160,7 +160,7 @@ fn main() {
     }
     let truth_uv = best.and_then(|(_, x)| rig.camera.project(x));
     if let (Some(t), Some(search)) = (truth_uv, &search) {
-        let sc = search.scores(&m.modulation, &m.offset, &m.mask, &cfg.marker);
+        let sc = search.scores(&m, &cfg.marker);
         let mut near: Vec<(f64, f32)> = (0..search.len())
             .map(|i| (search.candidate(i).0[0] - t[0], sc[i]))
             .filter(|(du, _)| du.abs() < 4.0)

@@ -60,8 +60,7 @@ fn schema(fields: Vec<Field>) -> Arc<Schema> {
 
 /// A table from named columns (all non-null).
 pub fn table(cols: Vec<(&str, ArrayRef)>) -> RecordBatch {
-    let fields = cols.iter().map(|(n, a)| Field::new(*n, a.data_type().clone(), false)).collect();
-    RecordBatch::try_new(schema(fields), cols.into_iter().map(|c| c.1).collect()).expect("columns agree")
+    table_nullable(cols, &[])
 }
 
 /// A table from named columns, those named in `nullable` declared nullable (whether or

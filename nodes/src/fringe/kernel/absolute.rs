@@ -150,6 +150,21 @@ const ACROSS: [f64; 4] = [0.35, 0.45, 0.55, 0.7];
 /// horizontal (nose bridge, upper lip) bends it sideways.
 const LEAN: f64 = 0.6;
 
+/// What [`MarkerSearch::judge`] finds for one candidate.
+struct Judged {
+    score: f32,
+    /// Camera column where the vertical arm crosses the epipolar line.
+    crossing: Option<f64>,
+    /// Darkness threshold (half the quadrants' data modulation) and lit threshold.
+    dark: f32,
+    lit: f32,
+}
+
+/// Pixel columns `[x0, x1]` of a vertical-arm sample's row window.
+fn row_window(s: &[f32; 2], win: f32) -> (usize, usize) {
+    ((s[0] - win).round() as usize, (s[0] + win).round() as usize)
+}
+
 fn projector_point(pr: &Projector, uv: [f64; 2], q: f64) -> [f64; 3] {
     // Projector-frame point at depth q, mapped back with X_c = R^T (X_p - t).
     let xp = [(uv[0] - pr.cx) / pr.fx * q, (uv[1] - pr.cy) / pr.fy * q, q];
@@ -259,46 +274,67 @@ impl MarkerSearch {
     }
 
     /// Contrast score of every candidate (`NEG_INFINITY` where it cannot be judged),
-    /// from the fringe modulation B, the offset A and the phase mask (row-major).
+    /// from the phase map's modulation B, offset A and mask.
     ///
-    /// Quadrant samples count where the four pixels around them are valid; there must
-    /// be at least half of them. Their mean offset `A_q` sets what "lit" means for the
-    /// arms: inside the cross the pattern keeps its offset, so an arm pixel is lit like
-    /// its surroundings, while shadow (ambient light only, about a fifteenth of it) and
+    /// Quadrant samples count where the four pixels around them are valid; at least 3
+    /// of the 8 must. Their mean offset `A_q` sets what "lit" means for the arms: inside
+    /// the cross the pattern keeps its offset, so an arm pixel is lit like its
+    /// surroundings, while shadow (ambient light only, about a fifteenth of it) and
     /// background are not; such pixels carry no fringe either and must not pass for an
-    /// arm. An arm sample takes the lowest data modulation B / A of those of its four
-    /// pixels whose offset is at least `lit_ratio x A_q` (the arms are only ~2 camera
-    /// pixels wide) and is unobserved when none is; each arm needs two observed samples
-    /// of five.
-    pub fn scores(&self, modulation: &[f32], offset: &[f32], valid: &[bool], params: &MarkerParams) -> Vec<f32> {
-        let n = self.width * self.height;
-        if modulation.len() != n || offset.len() != n || valid.len() != n {
+    /// arm. A sample takes the lowest data modulation B / A of its lit pixels (offset at
+    /// least `lit_ratio x A_q`): the four around it on a horizontal arm, a row window
+    /// on a vertical one. It is unobserved when it has no lit pixel, or when its lit
+    /// pixels are not dark but some pixel is unlit. An arm needs two observed samples
+    /// of four and scores the mean of its darker half; one arm may be unobserved. The
+    /// score is `1 - (darkest arm-half mean of the brightest arm) / (quadrant B / A)`.
+    pub fn scores(&self, map: &PhaseMap, params: &MarkerParams) -> Vec<f32> {
+        if !self.fits(map) {
             return vec![f32::NEG_INFINITY; self.candidates.len()];
         }
-        self.candidates.iter().map(|c| self.judge(c, modulation, offset, valid, params, false).0).collect()
+        self.candidates.iter().map(|c| self.judge(c, map, params, false).score).collect()
     }
 
-    /// Score of one candidate and, with `locate`, the camera column where its vertical
-    /// arm crosses the epipolar line (see [`MarkerSearch::scores`]), then the darkness
-    /// threshold (half the quadrants' data modulation) and the lit threshold.
-    fn judge(
-        &self,
-        c: &Candidate,
-        modulation: &[f32],
-        offset: &[f32],
-        valid: &[bool],
-        params: &MarkerParams,
-        locate: bool,
-    ) -> (f32, Option<f64>, f32, f32) {
-        let w = self.width;
-        let gamma = |p: usize| {
-            let a = offset[p];
-            if a > 0.0 {
-                modulation[p] / a
-            } else {
-                0.0
+    /// True when `map` has this search's camera size.
+    fn fits(&self, map: &PhaseMap) -> bool {
+        let n = self.width * self.height;
+        map.width == self.width
+            && map.height == self.height
+            && [map.phase.len(), map.offset.len(), map.modulation.len(), map.mask.len()].iter().all(|&l| l == n)
+    }
+
+    /// The dark lit pixels (offset at least `lit`, data modulation below `dark`) of
+    /// row-window `[x0, x1]` at row start `row`: their darkness-weighted mean column
+    /// and the first and last of them, `None` when there is none.
+    fn dark_run(
+        map: &PhaseMap,
+        row: usize,
+        (x0, x1): (usize, usize),
+        dark: f32,
+        lit: f32,
+    ) -> Option<(f64, usize, usize)> {
+        let (mut wsum, mut xsum, mut xl, mut xr) = (0f64, 0f64, usize::MAX, 0usize);
+        for x in x0..=x1 {
+            let p = row + x;
+            let g = map.gamma(p);
+            if map.offset[p] >= lit && g < dark {
+                let d = (dark - g) as f64;
+                wsum += d;
+                xsum += d * x as f64;
+                xl = xl.min(x);
+                xr = xr.max(x);
             }
-        };
+        }
+        (wsum > 0.0).then(|| (xsum / wsum, xl, xr))
+    }
+
+    /// Score of one candidate (see [`MarkerSearch::scores`]), its darkness and lit
+    /// thresholds and, with `locate`, the camera column where its vertical arm crosses
+    /// the epipolar line.
+    fn judge(&self, c: &Candidate, map: &PhaseMap, params: &MarkerParams, locate: bool) -> Judged {
+        let w = self.width;
+        let (offset, valid) = (&map.offset, &map.mask);
+        let gamma = |p: usize| map.gamma(p);
+        let none = Judged { score: f32::NEG_INFINITY, crossing: None, dark: 0.0, lit: 0.0 };
         let corners = |s: &[f32; 2]| {
             let p = s[1].floor() as usize * w + s[0].floor() as usize;
             [p, p + 1, p + w, p + w + 1]
@@ -317,13 +353,13 @@ impl MarkerSearch {
             }
         }
         if nq * 8 < c.quads.len() * 3 {
-            return (f32::NEG_INFINITY, None, 0.0, 0.0);
+            return none;
         }
         let (quad_g, quad_a) = (quad_g / nq as f32, quad_a / nq as f32);
         if quad_g.is_nan() || quad_g < params.min_quadrant_gamma {
-            return (f32::NEG_INFINITY, None, 0.0, 0.0);
+            return none;
         }
-        let lit = params.lit_ratio * quad_a;
+        let (dark, lit) = (0.5 * quad_g, params.lit_ratio * quad_a);
         // Darkest lit pixel of a sample: among the four around it on the
         // horizontal arms, along a row window across the vertical ones. A sample
         // is unobserved (infinite) when it has no lit pixel, or when its lit
@@ -338,7 +374,7 @@ impl MarkerSearch {
                     unlit = true;
                 }
             }
-            if unlit && low > 0.5 * quad_g {
+            if unlit && low > dark {
                 f32::INFINITY
             } else {
                 low
@@ -349,7 +385,7 @@ impl MarkerSearch {
                 return judge(&mut corners(s).into_iter());
             }
             let row = s[1].round() as usize * w;
-            let (x0, x1) = ((s[0] - win).round() as usize, (s[0] + win).round() as usize);
+            let (x0, x1) = row_window(s, win);
             judge(&mut (x0..=x1).map(|x| row + x))
         };
         // Every arm must be dark where it is lit; one arm may be unobserved
@@ -378,52 +414,34 @@ impl MarkerSearch {
             let keep = seen.div_ceil(2).max(2);
             worst = worst.max(vals[..keep].iter().sum::<f32>() / keep as f32);
         }
-        if unobserved > 1 {
-            return (f32::NEG_INFINITY, None, 0.0, 0.0);
-        }
         let score = 1.0 - worst / quad_g;
-        if !score.is_finite() {
-            return (f32::NEG_INFINITY, None, 0.0, 0.0);
+        if unobserved > 1 || !score.is_finite() {
+            return none;
         }
+        let mut out = Judged { score, crossing: None, dark, lit };
         if !locate {
-            return (score, None, 0.5 * quad_g, lit);
+            return out;
         }
-        // Where the vertical arm crosses the epipolar line: the centroid of the
-        // dark lit pixels in each vertical sample's window, weighted by their
-        // darkness, then a least-squares line x = a + b (y - y_centre).
-        let dark = 0.5 * quad_g;
+        // Where the vertical arm crosses the epipolar line: the centroid of the dark
+        // lit pixels in each vertical sample's window, then a least-squares line
+        // x = a + b (y - y_centre).
         let (mut sw, mut sy, mut sx, mut syy, mut sxy) = (0f64, 0f64, 0f64, 0f64, 0f64);
-        let mut rows = 0;
-        for arm in &c.arms[2..] {
-            for (smp, win) in arm {
-                let row = smp[1].round() as usize;
-                let (x0, x1) = ((smp[0] - win).round() as usize, (smp[0] + win).round() as usize);
-                let (mut wsum, mut xsum) = (0f64, 0f64);
-                for x in x0..=x1 {
-                    let p = row * w + x;
-                    let g = gamma(p);
-                    if offset[p] >= lit && g < dark {
-                        wsum += (dark - g) as f64;
-                        xsum += (dark - g) as f64 * x as f64;
-                    }
-                }
-                if wsum > 0.0 {
-                    let (x, y) = (xsum / wsum, row as f64 - c.centre[1] as f64);
-                    sw += 1.0;
-                    sy += y;
-                    sx += x;
-                    syy += y * y;
-                    sxy += x * y;
-                    rows += 1;
-                }
+        for (smp, win) in c.arms[2..].iter().flatten() {
+            let row = smp[1].round() as usize;
+            if let Some((x, _, _)) = Self::dark_run(map, row * w, row_window(smp, *win), dark, lit) {
+                let y = row as f64 - c.centre[1] as f64;
+                sw += 1.0;
+                sy += y;
+                sx += x;
+                syy += y * y;
+                sxy += x * y;
             }
         }
-        if rows < 2 {
-            return (score, None, 0.5 * quad_g, lit);
+        if sw >= 2.0 {
+            let det = sw * syy - sy * sy;
+            out.crossing = Some(if det.abs() > 1e-9 { (syy * sx - sy * sxy) / det } else { sx / sw });
         }
-        let det = sw * syy - sy * sy;
-        let a = if det.abs() > 1e-9 { (syy * sx - sy * sxy) / det } else { sx / sw };
-        (score, Some(a), dark, lit)
+        out
     }
 
     /// Candidate crosses, best first: the middle of every run of scores within 0.02 of
@@ -431,8 +449,8 @@ impl MarkerSearch {
     /// width of the arms, as the horizontal arm runs along the epipolar line), at most
     /// `max_candidates` of them. The caller keeps the first whose phase agrees with the
     /// marker's (see [`MarkerSearch::group_order`]).
-    pub fn find(&self, modulation: &[f32], offset: &[f32], valid: &[bool], params: &MarkerParams) -> Vec<MarkerHit> {
-        let scores = self.scores(modulation, offset, valid, params);
+    pub fn find(&self, map: &PhaseMap, params: &MarkerParams) -> Vec<MarkerHit> {
+        let scores = self.scores(map, params);
         let mut peaks: Vec<(f32, usize)> = Vec::new();
         let mut i = 0;
         while i < scores.len() {
@@ -464,8 +482,7 @@ impl MarkerSearch {
             .map(|(score, ci)| {
                 // Move to where the vertical arm crosses the line: the score's plateau
                 // is as wide as the arms' search windows, the crossing is sharp.
-                let (_, crossing, dark, lit) =
-                    self.judge(&self.candidates[ci], modulation, offset, valid, params, true);
+                let Judged { crossing, dark, lit, .. } = self.judge(&self.candidates[ci], map, params, true);
                 let ci = match crossing {
                     Some(u) => {
                         let (lo, hi) = (ci.saturating_sub(64), (ci + 64).min(self.candidates.len() - 1));
@@ -515,37 +532,16 @@ impl MarkerSearch {
     ) -> Option<(u32, i32, f64)> {
         let w = groups.width;
         let c = self.candidates.get(hit.candidate)?;
-        if map.phase.len() != w * groups.height || groups.label.len() != map.phase.len() {
+        if !self.fits(map) || groups.label.len() != map.phase.len() {
             return None;
         }
-        let gamma = |p: usize| {
-            let a = map.offset[p];
-            if a > 0.0 {
-                map.modulation[p] / a
-            } else {
-                0.0
-            }
-        };
-        let dark = |p: usize| map.offset[p] >= hit.lit && gamma(p) < hit.dark;
         let unwrapped = |p: usize| map.phase[p] as f64 + TAU * groups.order[p] as f64;
         let mut rows: Vec<(u32, f64)> = Vec::new();
         for (smp, win) in c.arms[2..].iter().flatten() {
             let row = smp[1].round() as usize * w;
-            let (x0, x1) = ((smp[0] - win).round() as usize, (smp[0] + win).round() as usize);
-            let (mut wsum, mut xsum, mut xl, mut xr) = (0f64, 0f64, usize::MAX, 0usize);
-            for x in x0..=x1 {
-                if dark(row + x) {
-                    let d = (hit.dark - gamma(row + x)) as f64;
-                    wsum += d;
-                    xsum += d * x as f64;
-                    xl = xl.min(x);
-                    xr = xr.max(x);
-                }
-            }
-            if wsum <= 0.0 {
+            let Some((xa, xl, xr)) = Self::dark_run(map, row, row_window(smp, *win), hit.dark, hit.lit) else {
                 continue;
-            }
-            let xa = xsum / wsum;
+            };
             let left = (1..=3).map(|d| xl.checked_sub(d)).find_map(|x| {
                 let x = x?;
                 (groups.label[row + x] != NO_GROUP).then_some(x)

@@ -426,7 +426,7 @@ impl Decoder {
         let set = &self.rig.fringes[s];
         if let Some(search) = &self.search[s] {
             // The best-scoring candidate whose group phase agrees with the marker's.
-            for mut hit in search.find(&m.modulation, &m.offset, &m.mask, &self.cfg.marker) {
+            for mut hit in search.find(m, &self.cfg.marker) {
                 let Some((label, k, residual)) = search.group_order(&hit, m, &g, &self.cfg.marker) else {
                     continue;
                 };

@@ -355,7 +355,7 @@ fn marker_search_rejects_shadow_and_out_of_phase_decoys() {
     let map = dec.set_phase(&refs(&ims), 0, 0).unwrap();
     let groups = spatial::unwrap_spatial(&map.phase, &map.mask, w, t.point.len() / w, &dec.cfg.spatial).unwrap();
     let search = dec.search[0].as_ref().unwrap();
-    let hits = search.find(&map.modulation, &map.offset, &map.mask, &dec.cfg.marker);
+    let hits = search.find(&map, &dec.cfg.marker);
     let decoy = hits.iter().find(|h| (h.camera_uv[0] - fake as f64).abs() < 2.0).expect("the lit decoy is a candidate");
     let (_, _, residual) = search.group_order(decoy, &map, &groups, &dec.cfg.marker).unwrap();
     assert!(residual.abs() > 2.0, "decoy residual {residual}");
