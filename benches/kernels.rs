@@ -6,7 +6,10 @@
 //!   of 3 subjects at d = 24,000 (issue 7; tools/bench_sklearn.py times scikit-learn and
 //!   scipy on the same inputs, results in tools/bench_learn_result.txt);
 //! - one constrained FFD fit of an ~8K-vertex model to a ~75K-point scan, 2-level
-//!   tracking preset (issue 5).
+//!   tracking preset (issue 5);
+//! - the fine tracker's texture term on one 512 x 512 frame of the ICT face: building
+//!   the smoothed texture frame, and one pass of the correction for the face's own
+//!   vertices slid 1 mm along the skin (issue 6).
 //!
 //! `cargo bench --bench kernels`. Figures depend on the machine's load: this is a
 //! 2-core machine.
@@ -17,18 +20,26 @@ use faceflow_nodes::fringe::kernel::{DecodeConfig, Decoder, UnwrapMethod};
 use faceflow_nodes::render::kernel::{ImageModel, MeshScene, Renderer};
 use faceflow_nodes::rig::{FringeSet, Rig};
 
-fn bench_render(c: &mut Criterion) {
+/// The ICT neutral face toward the camera at 700 mm (ICT +y up, +z toward the viewer):
+/// vertices, triangles, grey and colour albedo.
+type IctFace = (Vec<[f64; 3]>, Vec<[u32; 3]>, Vec<f32>, Vec<[f32; 3]>);
+
+fn ict_face() -> IctFace {
     let ict = faceflow_nodes::synth::op::load_ict(std::path::Path::new("datasets/ict-face-light")).unwrap();
     let mut v = ict.neutral_mm();
-    // Face toward the camera at 700 mm (ICT +y up, +z toward the viewer).
     for p in &mut v {
         *p = [p[0], -p[1], 790.0 - p[2]];
     }
     let (albedo, rgb) = faceflow_nodes::synth::capture_op::skin_albedo(&ict.neutral_mm());
+    (v, ict.triangles, albedo, rgb)
+}
+
+fn bench_render(c: &mut Criterion) {
+    let (v, triangles, albedo, rgb) = ict_face();
     let rig = Rig::default_synthetic();
     let r = Renderer::new(&rig).unwrap();
     let model = ImageModel::default();
-    let scene = MeshScene { vertices: &v, faces: &ict.triangles, albedo: &albedo, rgb: Some(&rgb) };
+    let scene = MeshScene { vertices: &v, faces: &triangles, albedo: &albedo, rgb: Some(&rgb) };
     c.bench_function("render_512x512_ict_face", |b| {
         b.iter(|| {
             let gb = r.trace_mesh(&scene).unwrap();
@@ -148,5 +159,48 @@ fn bench_grbf(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench_render, bench_decode, bench_lle, bench_grbf);
+fn bench_texture(c: &mut Criterion) {
+    use faceflow_nodes::render::kernel::PixelState;
+    use faceflow_nodes::track::kernel::photometric::{
+        mesh_edges, reference, refine, PhotometricParams, TextureFrame, TexturedPixel,
+    };
+    let (v, triangles, albedo, rgb) = ict_face();
+    let rig = Rig::default_synthetic();
+    let r = Renderer::new(&rig).unwrap();
+    let scene = MeshScene { vertices: &v, faces: &triangles, albedo: &albedo, rgb: Some(&rgb) };
+    let gb = r.trace_mesh(&scene).unwrap();
+    let w = gb.width as usize;
+    let pixels: Vec<TexturedPixel> = (0..gb.state.len())
+        .filter(|&i| gb.state[i] == PixelState::Lit)
+        .map(|i| TexturedPixel {
+            u: (i % w) as u32,
+            v: (i / w) as u32,
+            z: gb.point[i][2],
+            intensity: (gb.rgb[i].iter().map(|&c| (c * 255.0).round() as f64).sum::<f64>()) / (3.0 * 255.0),
+        })
+        .collect();
+    let frame = TextureFrame::from_pixels(w, gb.height as usize, &pixels, 1.5).unwrap();
+    let normals: Vec<[f64; 3]> = faceflow_nodes::register::kernel::fit::vertex_normals(&v, &triangles)
+        .unwrap()
+        .iter()
+        .map(|n| [n[0], n[1], n[2]])
+        .collect();
+    let p = PhotometricParams::default();
+    let refs = reference(&rig.camera, &frame, &v, &normals, &p);
+    let edges = mesh_edges(&triangles);
+    // The start: every vertex 1 mm off along the skin (x, tangential where the face is frontal).
+    let start: Vec<[f64; 3]> = v.iter().map(|x| [x[0] + 1.0, x[1], x[2]]).collect();
+    let mut g = c.benchmark_group("texture_term");
+    g.sample_size(10);
+    g.bench_function("frame_512x512_blur_1.5px", |b| {
+        b.iter(|| std::hint::black_box(TextureFrame::from_pixels(w, gb.height as usize, &pixels, 1.5).unwrap()))
+    });
+    let name = format!("refine_ict_{}_vertices_6_iterations", v.len());
+    g.bench_function(&name, |b| {
+        b.iter(|| std::hint::black_box(refine(&rig.camera, &frame, &start, &normals, &refs, &edges, &p).unwrap()))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench_render, bench_decode, bench_lle, bench_grbf, bench_texture);
 criterion_main!(benches);

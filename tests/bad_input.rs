@@ -454,3 +454,37 @@ fn a_report_path_inside_an_existing_file_fails_naming_the_node() {
     assert!(text.contains("blocker"), "{text}");
     assert!(text.contains("gen: computed"), "{text}");
 }
+
+#[test]
+fn a_texture_term_on_points_without_colour() {
+    use faceflow_nodes::io;
+    use faceflow_nodes::track::fine::read_texture_pixels;
+    let cols = |rgb: bool| {
+        let mut c = vec![
+            ("subject", io::strings(["s1", "s1", "s1"])),
+            ("frame", io::u32s([0, 0, 1])),
+            ("u", io::u32s([10, 11, 10])),
+            ("v", io::u32s([20, 20, 20])),
+            ("x", io::f64s([0.0, 0.5, 0.0])),
+            ("y", io::f64s([0.0; 3])),
+            ("z", io::f64s([700.0, 700.5, 701.0])),
+        ];
+        if rgb {
+            c.push(("r", std::sync::Arc::new(arrow_array::UInt8Array::from(vec![255u8, 0, 30])) as _));
+            c.push(("g", std::sync::Arc::new(arrow_array::UInt8Array::from(vec![255u8, 0, 60])) as _));
+            c.push(("b", std::sync::Arc::new(arrow_array::UInt8Array::from(vec![255u8, 0, 90])) as _));
+        }
+        io::table(c)
+    };
+    let e = read_texture_pixels(&cols(false), "points").unwrap_err().message;
+    assert!(
+        e.contains("input `capture` is connected for the texture term, but input `points` has no r, g, b columns"),
+        "{e}"
+    );
+    let px = read_texture_pixels(&cols(true), "points").unwrap();
+    let f0 = &px[&("s1".to_string(), 0)];
+    assert_eq!(f0.len(), 2);
+    assert_eq!((f0[0].u, f0[0].v, f0[0].intensity), (10, 20, 1.0));
+    assert_eq!(f0[1].intensity, 0.0);
+    assert!((px[&("s1".to_string(), 1)][0].intensity - 60.0 / 255.0).abs() < 1e-12);
+}

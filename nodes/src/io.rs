@@ -29,6 +29,9 @@ pub fn f64_column(batch: &RecordBatch, port: &str, name: &str) -> Result<Vec<f64
         DataType::UInt16 => {
             c.as_primitive::<arrow_array::types::UInt16Type>().values().iter().map(|&x| x as f64).collect()
         }
+        DataType::UInt8 => {
+            c.as_primitive::<arrow_array::types::UInt8Type>().values().iter().map(|&x| x as f64).collect()
+        }
         t => return Err(OpError::new(format!("column `{name}` of input `{port}` has type {t}, expected a number"))),
     };
     if let Some(i) = v.iter().position(|x| !x.is_finite()) {

@@ -9,8 +9,11 @@ use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Params, 
 
 use crate::io;
 use crate::register::kernel::distance::ScanDistance;
+use crate::register::kernel::fit::vertex_normals;
 use crate::register::kernel::fit::{fit_with_scan, FitParams};
 use crate::register::op::{ffd_param_decls, ffd_params, read_scans, subject_mesh, tracked_mesh_table};
+use crate::rig::Camera;
+use crate::track::kernel::photometric::{self, PhotometricParams, TextureFrame, TexturedPixel};
 
 /// Reads a `stencils` table: one (parent, weight) list per fine vertex, in vertex order.
 pub fn read_stencils(batch: &arrow_array::RecordBatch, port: &str) -> Result<Vec<Vec<(u32, f64)>>, OpError> {
@@ -74,7 +77,7 @@ impl Op for TrackFine {
          sequence). A frame whose fit keeps too few inliers is flagged in `quality` and keeps its starting mesh."
     }
     fn version(&self) -> u32 {
-        4
+        5
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![
@@ -109,6 +112,7 @@ impl Op for TrackFine {
                 "a frame whose fit keeps fewer surface samples than this fraction is flagged (quality `lost`) and keeps the coarse result",
             ),
         ];
+        p.extend(photometric_param_decls());
         p.extend(ffd_param_decls(2, 5));
         p
     }
@@ -125,6 +129,12 @@ impl Op for TrackFine {
                 "feature points (face.model `features`), for `feature_constraints`",
             )
             .whole(),
+            PortDecl::optional(
+                "capture",
+                "capture",
+                "the capture, for its camera calibration: with it, and `points` carrying r, g, b (fringe.decode with \
+                 `textures`), each frame's start is first corrected by the texture term (`texture`)",
+            ),
         ]
     }
     fn outputs(&self) -> Vec<PortDecl> {
@@ -171,6 +181,22 @@ impl Op for TrackFine {
                 stencils.len()
             )));
         }
+        let texture = match inputs.opt("capture") {
+            Some(cap) if refine && ctx.params.bool("texture")? => {
+                let rig = crate::capture::op::rig_of(cap, "capture")?;
+                let pixels = read_texture_pixels(inputs.get("points")?, "points")?;
+                Some(Texture {
+                    camera: rig.camera,
+                    pixels,
+                    params: photometric_params(ctx.params)?,
+                    blur: ctx.params.f64("texture_blur_px")?,
+                    edges: photometric::mesh_edges(&faces),
+                    before: ctx.params.str("texture_pass")? != "after",
+                    after: ctx.params.str("texture_pass")? != "before",
+                })
+            }
+            _ => None,
+        };
         let mut out_frames: Vec<OutFrame> = Vec::new();
         let subjects: Vec<&String> = scans.keys().collect();
         for s in subjects {
@@ -199,7 +225,12 @@ impl Op for TrackFine {
                 }
                 coarse_of.insert(f.frame, c);
             }
-            let fit_frame = |start: Vec<[f64; 3]>, scan: &[[f64; 3]]| -> (Vec<[f64; 3]>, FrameQuality) {
+            // The texture term's reference intensities, from the subject's first frame.
+            let refs = match (&texture, frames.first()) {
+                (Some(t), Some(f0)) => Some(t.reference(s, f0.frame, b, &faces)?),
+                _ => None,
+            };
+            let fit_frame = |start: Vec<[f64; 3]>, frame: u32, scan: &[[f64; 3]]| -> (Vec<[f64; 3]>, FrameQuality) {
                 if !refine {
                     let q =
                         FrameQuality { ok: true, inliers: 1.0, note: "not refined".into(), ..FrameQuality::failed() };
@@ -208,6 +239,19 @@ impl Op for TrackFine {
                 let sd = match ScanDistance::build(scan, &params.distance) {
                     Ok(sd) => sd,
                     Err(e) => return (start, FrameQuality { note: e.to_string(), ..FrameQuality::failed() }),
+                };
+                // A frame the texture term cannot use keeps its start (and says why).
+                let tex_frame = match (&texture, &refs) {
+                    (Some(t), Some(_)) => Some(t.frame(s, frame)),
+                    _ => None,
+                };
+                let (start, tex, tex_note) = match (&texture, &refs, &tex_frame) {
+                    (_, _, Some(Err(e))) => (start, None, e.clone()),
+                    (Some(t), Some(refs), Some(Ok(tf))) if t.before => match t.refine(tf, &start, &faces, refs) {
+                        Ok((v, rep)) => (v, Some(rep), String::new()),
+                        Err(e) => (start, None, e),
+                    },
+                    _ => (start, None, String::new()),
                 };
                 let constraints = project_features(&start, &feature_vertices, &sd);
                 match fit_with_scan(&start, &faces, &sd, &constraints, &params) {
@@ -219,12 +263,27 @@ impl Op for TrackFine {
                             distance: r.mean_abs_distance,
                             iterations: r.iterations as u32,
                             note: if ok {
-                                String::new()
+                                tex_note
                             } else {
                                 format!("only {:.0}% of the surface found the scan", 100.0 * r.inlier_fraction)
                             },
+                            texture: tex,
+                            texture_after: None,
                         };
-                        (if ok { r.vertices } else { start }, q)
+                        if !ok {
+                            return (start, q);
+                        }
+                        // The FFD fit slides the surface along itself too: the texture
+                        // term's second pass takes that back.
+                        match (&texture, &refs, &tex_frame) {
+                            (Some(t), Some(refs), Some(Ok(tf))) if t.after => {
+                                match t.refine(tf, &r.vertices, &faces, refs) {
+                                    Ok((v, rep)) => (v, FrameQuality { texture_after: Some(rep), ..q }),
+                                    Err(e) => (r.vertices, FrameQuality { note: e, ..q }),
+                                }
+                            }
+                            _ => (r.vertices, q),
+                        }
                     }
                     Err(e) => (start, FrameQuality { note: e.to_string(), ..FrameQuality::failed() }),
                 }
@@ -239,7 +298,7 @@ impl Op for TrackFine {
                         None => carry(b, &stencils, c, &coarse_ref),
                     };
                     let scan: Vec<[f64; 3]> = f.points.iter().map(|p| p.xyz).collect();
-                    let r = fit_frame(start, &scan);
+                    let r = fit_frame(start, f.frame, &scan);
                     if r.1.ok {
                         prev = Some((r.0.clone(), c));
                     }
@@ -253,7 +312,7 @@ impl Op for TrackFine {
                     .map(|f| {
                         let start = carry(b, &stencils, coarse_of[&f.frame], &coarse_ref);
                         let scan: Vec<[f64; 3]> = f.points.iter().map(|p| p.xyz).collect();
-                        fit_frame(start, &scan)
+                        fit_frame(start, f.frame, &scan)
                     })
                     .collect()
             };
@@ -266,6 +325,8 @@ impl Op for TrackFine {
         let images: Vec<Option<u32>> = out_frames.iter().map(|m| m.2).collect();
         let mesh = tracked_mesh_table(&mf, &images);
         let q = |g: &dyn Fn(&FrameQuality) -> f64| io::f64s(out_frames.iter().map(|m| g(&m.4)));
+        let first = |q: &FrameQuality| q.texture.clone().or_else(|| q.texture_after.clone());
+        let last = |q: &FrameQuality| q.texture_after.clone().or_else(|| q.texture.clone());
         let quality = io::table(vec![
             ("subject", io::strings(out_frames.iter().map(|m| m.0.as_str()))),
             ("frame", io::u32s(out_frames.iter().map(|m| m.1))),
@@ -274,6 +335,20 @@ impl Op for TrackFine {
             ("mean_distance_mm", q(&|x| if x.distance.is_finite() { x.distance } else { -1.0 })),
             ("iterations", io::u32s(out_frames.iter().map(|m| m.4.iterations))),
             ("note", io::strings(out_frames.iter().map(|m| m.4.note.as_str()))),
+            ("texture_vertices", io::u32s(out_frames.iter().map(|m| last(&m.4).map_or(0, |t| t.observed as u32)))),
+            (
+                "texture_residual_start",
+                io::f64s(out_frames.iter().map(|m| first(&m.4).map_or(0.0, |t| t.residual_before))),
+            ),
+            ("texture_residual_end", io::f64s(out_frames.iter().map(|m| last(&m.4).map_or(0.0, |t| t.residual_after)))),
+            (
+                "texture_shift_before_mm",
+                io::f64s(out_frames.iter().map(|m| m.4.texture.as_ref().map_or(0.0, |t| t.mean_shift))),
+            ),
+            (
+                "texture_shift_after_mm",
+                io::f64s(out_frames.iter().map(|m| m.4.texture_after.as_ref().map_or(0.0, |t| t.mean_shift))),
+            ),
         ]);
         Ok(Outputs::from([("mesh".into(), mesh), ("quality".into(), quality)]))
     }
@@ -308,11 +383,164 @@ struct FrameQuality {
     distance: f64,
     iterations: u32,
     note: String,
+    /// The texture term's passes before and after the FFD fit.
+    texture: Option<photometric::RefineReport>,
+    texture_after: Option<photometric::RefineReport>,
 }
 
 impl FrameQuality {
     /// A frame whose fit could not run at all (the caller sets the note).
     fn failed() -> Self {
-        FrameQuality { ok: false, inliers: 0.0, distance: f64::NAN, iterations: 0, note: String::new() }
+        FrameQuality {
+            ok: false,
+            inliers: 0.0,
+            distance: f64::NAN,
+            iterations: 0,
+            note: String::new(),
+            texture: None,
+            texture_after: None,
+        }
     }
+}
+
+/// The texture term's inputs: the camera, every frame's decoded pixels with their
+/// intensity, and its parameters.
+struct Texture {
+    camera: Camera,
+    pixels: BTreeMap<(String, u32), Vec<TexturedPixel>>,
+    params: PhotometricParams,
+    blur: f64,
+    edges: Vec<[u32; 2]>,
+    /// Run the pass before the FFD fit, and the one after it.
+    before: bool,
+    after: bool,
+}
+
+impl Texture {
+    fn frame(&self, subject: &str, frame: u32) -> Result<TextureFrame, String> {
+        let px = self
+            .pixels
+            .get(&(subject.to_string(), frame))
+            .ok_or_else(|| format!("input `points` has no r, g, b for subject {subject} frame {frame}"))?;
+        TextureFrame::from_pixels(self.camera.width as usize, self.camera.height as usize, px, self.blur)
+            .map_err(|e| format!("input `points`, subject {subject} frame {frame}: {e}"))
+    }
+
+    fn normals(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> Result<Vec<[f64; 3]>, String> {
+        let n = vertex_normals(vertices, faces).map_err(|e| e.to_string())?;
+        Ok(n.iter().map(|v| [v[0], v[1], v[2]]).collect())
+    }
+
+    /// Reference intensities of the base mesh in the subject's first frame.
+    fn reference(
+        &self,
+        subject: &str,
+        frame: u32,
+        base: &[[f64; 3]],
+        faces: &[[u32; 3]],
+    ) -> Result<Vec<Option<f64>>, OpError> {
+        let tf = self.frame(subject, frame).map_err(OpError::new)?;
+        let n = Self::normals(base, faces).map_err(OpError::new)?;
+        let refs = photometric::reference(&self.camera, &tf, base, &n, &self.params);
+        if refs.iter().all(|r| r.is_none()) {
+            return Err(OpError::new(format!(
+                "texture term: no vertex of subject {subject}'s base mesh is visible in frame {frame}'s texture \
+                 (is `capture` the capture these points were decoded from?)"
+            )));
+        }
+        Ok(refs)
+    }
+
+    fn refine(
+        &self,
+        tf: &TextureFrame,
+        start: &[[f64; 3]],
+        faces: &[[u32; 3]],
+        refs: &[Option<f64>],
+    ) -> Result<(Vec<[f64; 3]>, photometric::RefineReport), String> {
+        let n = Self::normals(start, faces)?;
+        photometric::refine(&self.camera, tf, start, &n, refs, &self.edges, &self.params)
+            .map_err(|e| format!("texture term: {e}"))
+    }
+}
+
+/// Every frame's decoded pixels with their intensity, the mean of r, g, b over 255 (an
+/// error naming the port when the points carry no colour).
+pub fn read_texture_pixels(
+    batch: &arrow_array::RecordBatch,
+    port: &str,
+) -> Result<BTreeMap<(String, u32), Vec<TexturedPixel>>, OpError> {
+    if batch.column_by_name("r").is_none() {
+        return Err(OpError::new(format!(
+            "input `capture` is connected for the texture term, but input `{port}` has no r, g, b columns \
+             (decode with `textures` connected, or set texture = false)"
+        )));
+    }
+    let subj = io::str_array(batch, port, "subject")?;
+    let frame = io::u32_column(batch, port, "frame")?;
+    let u = io::f64_column(batch, port, "u")?;
+    let v = io::f64_column(batch, port, "v")?;
+    let z = io::f64_column(batch, port, "z")?;
+    let rgb = [io::f64_column(batch, port, "r")?, io::f64_column(batch, port, "g")?, io::f64_column(batch, port, "b")?];
+    let mut out = BTreeMap::new();
+    for (a, b) in io::key_runs(subj, &frame) {
+        let px: Vec<TexturedPixel> = (a..b)
+            .map(|i| TexturedPixel {
+                u: u[i].max(0.0) as u32,
+                v: v[i].max(0.0) as u32,
+                z: z[i],
+                intensity: (rgb[0][i] + rgb[1][i] + rgb[2][i]) / (3.0 * 255.0),
+            })
+            .collect();
+        out.entry((subj.value(a).to_string(), frame[a])).or_insert_with(Vec::new).extend(px);
+    }
+    Ok(out)
+}
+
+fn photometric_param_decls() -> Vec<ParamDecl> {
+    let d = PhotometricParams::default();
+    let f = |min: f64| ParamTy::Float { min: Some(min), max: None };
+    vec![
+        ParamDecl::new(
+            "texture",
+            ParamTy::Bool,
+            true,
+            "with `capture` connected: before the FFD fit, correct each frame's start so that every visible vertex keeps \
+             the texture intensity it had in the first frame (model-based optical flow, the image term of the paper's \
+             coarse tracker [GVM03] carried to the fine level): the distance data cannot see the skin sliding along itself",
+        ),
+        ParamDecl::new(
+            "texture_pass",
+            ParamTy::Choice(vec!["both", "before", "after"]),
+            "both",
+            "when the texture term runs: on the start before the FFD fit, on its result after, or both (track.toml, \
+             3 x 20 frames, mean drift s1 / s2 / s3: both 0.347 / 0.609 / 0.277 mm, after 0.356 / 0.640 / 0.275, \
+             before 0.482 / 0.930 / 0.350, none 0.617 / 1.332 / 0.352): the distance fit slides the surface along \
+             itself as well",
+        ),
+        ParamDecl::new(
+            "texture_sigma",
+            f(1e-6),
+            d.sigma,
+            "intensity scale of the texture term's residuals (intensity 0..1): it sets the data term's weight against \
+             the membrane and the normal penalty (track.toml, pass before only, mean drift s1 / s2: 0.004 gives \
+             0.617 / 1.332 mm, 0.001 gives 0.528 / 1.102, 0.0003 gives 0.482 / 0.930, 0.0001 gives 0.486 / 0.904)",
+        ),
+        ParamDecl::new("texture_smoothness", f(0.0), d.smoothness, "membrane weight over the mesh edges (1/mm^2, in units of the data term)"),
+        ParamDecl::new("texture_normal_weight", f(0.0), d.normal_weight, "weight of the correction's normal component (1/mm^2): the FFD fit owns the normal direction"),
+        ParamDecl::new("texture_iterations", ParamTy::Int { min: Some(1), max: Some(100) }, d.iterations as i64, "Gauss-Newton iterations of the texture term"),
+        ParamDecl::new("texture_blur_px", f(0.0), 1.5, "Gaussian smoothing of the texture (pixels) before it is differentiated"),
+    ]
+}
+
+fn photometric_params(p: &Params) -> Result<PhotometricParams, OpError> {
+    let out = PhotometricParams {
+        sigma: p.f64("texture_sigma")?,
+        smoothness: p.f64("texture_smoothness")?,
+        normal_weight: p.f64("texture_normal_weight")?,
+        iterations: p.usize("texture_iterations")?,
+        ..PhotometricParams::default()
+    };
+    out.validate().map_err(OpError::new)?;
+    Ok(out)
 }

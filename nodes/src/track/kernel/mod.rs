@@ -15,6 +15,7 @@
 //!   the per-frame quality record.
 
 pub mod fit;
+pub mod photometric;
 pub mod rig;
 pub mod sequence;
 pub mod synthetic;
