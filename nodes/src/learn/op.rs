@@ -248,7 +248,8 @@ impl Op for EmbedLle {
          `k_range`, the k whose fitted generative model (unify, GRBF) reconstructs the sequence best (paper §4.1)."
     }
     fn version(&self) -> u32 {
-        2
+        // 3: `k = "auto"` scores with manifold.unify v2's whitened mean.
+        3
     }
     fn params(&self) -> Vec<ParamDecl> {
         vec![
@@ -394,11 +395,13 @@ impl Op for ManifoldUnify {
         "Unifies the subjects' embedded manifolds (paper §4.1): a natural cubic spline through each subject's points with \
          the parameter normalised to [0, 1], resampling at equal intervals, normalisation to unit RMS radius, sign and \
          rotation alignment to the first subject (orthogonal Procrustes with reflection), then the mean manifold by \
-         iterated regularised thin-plate-spline warping of every curve to the mean (after Chui and Rangarajan). Outputs \
-         every frame's unified coordinates and the mean manifold samples (subject `mean`)."
+         iterated regularised thin-plate-spline warping of every curve to the mean (after Chui and Rangarajan), the mean \
+         given back its first covariance after every step so that it cannot collapse onto its dominant direction \
+         (version 1 only rescaled it, and on tracked sequences the unified manifold became a line). Outputs every frame's unified \
+         coordinates and the mean manifold samples (subject `mean`)."
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn params(&self) -> Vec<ParamDecl> {
         vec![

@@ -15,8 +15,16 @@
 //! 5. mean manifold: start from the mean of the aligned curves; repeat: fit for each
 //!    subject a regularised TPS warp `R^e -> R^e` (bending regulariser `warp_lambda`)
 //!    taking its aligned curve to the current mean, average the warped curves, centre
-//!    and rescale the average to unit RMS radius (so it cannot shrink), until the mean
-//!    moves less than `tolerance` (RMS over samples) or `max_iterations` is reached.
+//!    them and give them back the covariance of the first mean (whiten, then colour),
+//!    until the mean moves less than `tolerance` (RMS over samples) or
+//!    `max_iterations` is reached. The covariance, not only the RMS radius, because the
+//!    warped curves are linear in the mean (`H_s mean`, below): with a rescale alone the
+//!    loop is a power iteration of the averaged hat operator on each coordinate, every
+//!    coordinate converges to the same dominant eigenvector, and the mean collapses onto
+//!    a line. On paper.toml's tracked sequences it did (singular values of the centred
+//!    mean 10, 0.22 and 0.0003, every frame's unified point on one line), so rest frames
+//!    with different geometry met at one manifold point. Restoring the covariance makes
+//!    it a subspace iteration that keeps the first mean's spread in every direction.
 //!
 //! Every frame's unified coordinates are its normalised, aligned embedded point passed
 //! through its subject's final warp (the spline interpolates the frames, so this is the
@@ -176,6 +184,41 @@ fn rms_normalise(pts: &mut [f64], dim: usize) -> (Vec<f64>, f64) {
     (c, s)
 }
 
+/// Covariance (`dim x dim`) of a centred curve's rows.
+fn covariance(pts: &[f64], dim: usize) -> nalgebra::DMatrix<f64> {
+    let n = (pts.len() / dim).max(1) as f64;
+    let mut cov = nalgebra::DMatrix::<f64>::zeros(dim, dim);
+    for row in pts.chunks_exact(dim) {
+        for a in 0..dim {
+            for b in 0..dim {
+                cov[(a, b)] += row[a] * row[b] / n;
+            }
+        }
+    }
+    cov
+}
+
+/// `C^power` of a symmetric positive semi-definite matrix; eigenvalues below 1e-12 of
+/// the largest (directions without extent) map to 0 for negative powers, so that they
+/// are left flat instead of being blown up.
+fn sym_power(c: &nalgebra::DMatrix<f64>, power: f64) -> nalgebra::DMatrix<f64> {
+    let eig = c.clone().symmetric_eigen();
+    let top = eig.eigenvalues.max();
+    let f = eig.eigenvalues.map(|l| if l > 1e-12 * top { l.powf(power) } else { 0.0 });
+    &eig.eigenvectors * nalgebra::DMatrix::from_diagonal(&f) * eig.eigenvectors.transpose()
+}
+
+/// Centres the curve and gives it the covariance whose square root is `target_sqrt`:
+/// `M <- M C^(-1/2) T` with `C` its own covariance (whitening, then colouring).
+fn restore_covariance(pts: &mut [f64], dim: usize, target_sqrt: &nalgebra::DMatrix<f64>) {
+    rms_normalise(pts, dim);
+    let map = sym_power(&covariance(pts, dim), -0.5) * target_sqrt;
+    for row in pts.chunks_exact_mut(dim) {
+        let r: Vec<f64> = (0..dim).map(|b| (0..dim).map(|a| row[a] * map[(a, b)]).sum()).collect();
+        row.copy_from_slice(&r);
+    }
+}
+
 fn as_mat(pts: &[f64], dim: usize) -> MatRef<'_, f64> {
     MatRef::from_row_major_slice(pts, pts.len() / dim, dim)
 }
@@ -260,6 +303,8 @@ pub fn unify(embeddings: &[MatRef<'_, f64>], p: &UnifyParams) -> Result<Unified>
         hats.push(super::linalg::matmul(d.as_ref(), op.as_ref(), Par::Seq));
     }
     let mut mean = average(&curves);
+    // Every iteration's mean gets the first mean's covariance back (see step 5).
+    let target_sqrt = sym_power(&covariance(&mean, dim), 0.5);
     let mut iterations = 0;
     let mut converged = false;
     while iterations < p.max_iterations.max(1) {
@@ -271,7 +316,8 @@ pub fn unify(embeddings: &[MatRef<'_, f64>], p: &UnifyParams) -> Result<Unified>
                 super::linalg::to_row_major(w.as_ref())
             })
             .collect();
-        let next = average(&warped);
+        let mut next = average(&warped);
+        restore_covariance(&mut next, dim, &target_sqrt);
         let change = (next.iter().zip(&mean).map(|(a, b)| (a - b).powi(2)).sum::<f64>() / p.samples as f64).sqrt();
         mean = next;
         if change <= p.tolerance {
@@ -393,5 +439,68 @@ mod tests {
         assert!(u.windows(2).all(|w| w[1] > w[0]));
         assert_eq!(u[0], 0.0);
         assert_eq!(u[19], 1.0);
+    }
+
+    /// Sequences like tracked ones: a smile out and back, with most frames near rest and
+    /// per-frame jitter, embedded in 3-D and whitened. The mean manifold keeps the first
+    /// mean's covariance, and every subject's unified frames keep three directions.
+    /// manifold.unify v1 fails the first assertion here; it collapsed onto a line on
+    /// paper.toml's tracked sequences, which this small case does not reproduce.
+    #[test]
+    fn the_mean_manifold_keeps_its_covariance_and_does_not_collapse() {
+        let mut seed = 7u64;
+        let mut rnd = move || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+        };
+        let subject = |t: usize, amp: f64, rnd: &mut dyn FnMut() -> f64| {
+            Mat::from_fn(t, 3, |i, a| {
+                let s = i as f64 / (t - 1) as f64;
+                let smile = (std::f64::consts::PI * (s / 0.4).min(1.0)).sin().max(0.0);
+                let v = match a {
+                    0 => amp * smile,
+                    1 => 0.3 * smile * smile + 0.1 * s,
+                    _ => 0.2 * (6.0 * s).sin() * smile,
+                };
+                v + 0.02 * rnd()
+            })
+        };
+        // Whitened, as LLE's embeddings are (orthonormal columns, here unit covariance).
+        let whitened = |m: Mat<f64>| {
+            let mut pts = super::super::linalg::to_row_major(m.as_ref());
+            rms_normalise(&mut pts, 3);
+            let w = sym_power(&covariance(&pts, 3), -0.5);
+            Mat::from_fn(m.nrows(), 3, |i, b| (0..3).map(|a| pts[i * 3 + a] * w[(a, b)]).sum::<f64>())
+        };
+        let subs: Vec<Mat<f64>> = (0..3).map(|k| whitened(subject(150, 1.0 + 0.3 * k as f64, &mut rnd))).collect();
+        let refs: Vec<MatRef<'_, f64>> = subs.iter().map(|m| m.as_ref()).collect();
+        let p = UnifyParams { max_iterations: 200, ..UnifyParams::default() };
+        let u = unify(&refs, &p).unwrap();
+        // The mean's covariance is the first mean's.
+        let mut first = vec![0.0; u.mean.len()];
+        let aligned: Vec<Vec<f64>> = u.subjects.iter().map(|s| s.aligned.clone()).collect();
+        for c in &aligned {
+            for (a, b) in first.iter_mut().zip(c) {
+                *a += b / aligned.len() as f64;
+            }
+        }
+        rms_normalise(&mut first, 3);
+        let mut mean = u.mean.clone();
+        rms_normalise(&mut mean, 3);
+        let (c0, c1) = (covariance(&first, 3), covariance(&mean, 3));
+        assert!((c0 - c1).abs().max() < 1e-9, "covariance kept");
+        // Every subject's unified frames span three directions, as its embedding does.
+        for s in &u.subjects {
+            let m = &s.unified;
+            let n = m.nrows();
+            let mut c = nalgebra::Matrix3::<f64>::zeros();
+            let mu: Vec<f64> = (0..3).map(|k| (0..n).map(|i| m[(i, k)]).sum::<f64>() / n as f64).collect();
+            for i in 0..n {
+                let r = nalgebra::Vector3::new(m[(i, 0)] - mu[0], m[(i, 1)] - mu[1], m[(i, 2)] - mu[2]);
+                c += r * r.transpose();
+            }
+            let ev = c.symmetric_eigen().eigenvalues;
+            assert!(ev.min() > 0.05 * ev.max(), "unified frames collapsed: variances {ev:?}");
+        }
     }
 }
