@@ -74,7 +74,11 @@ impl Op for TrackFine {
          mesh starts the cubic B-spline FFD fit to the frame's scan (SSD of the distance embeddings over the surface and \
          its narrow-band clones, bending energy, robust loss). With `init = \"previous\"` the fit starts from the \
          previous frame's fine result plus the coarse motion since then (temporal coherence; frames then run in \
-         sequence). A frame whose fit keeps too few inliers is flagged in `quality` and keeps its starting mesh."
+         sequence). With `capture` connected (for its calibration) and points that carry r, g, b, a texture term \
+         (model-based optical flow, after the image term of the paper's coarse tracker [GVM03]; docs/tracking.md) \
+         corrects the start before the fit and the fit's result after it, so that every visible vertex keeps the \
+         texture intensity it had in the first frame: the distance data cannot see the skin sliding along itself. \
+         A frame whose fit keeps too few inliers is flagged in `quality` and keeps its starting mesh."
     }
     fn version(&self) -> u32 {
         5
@@ -133,7 +137,7 @@ impl Op for TrackFine {
                 "capture",
                 "capture",
                 "the capture, for its camera calibration: with it, and `points` carrying r, g, b (fringe.decode with \
-                 `textures`), each frame's start is first corrected by the texture term (`texture`)",
+                 `textures`), the texture term runs (`texture`, `texture_pass`)",
             ),
         ]
     }
@@ -147,7 +151,9 @@ impl Op for TrackFine {
             PortDecl::new(
                 "quality",
                 "table",
-                "per frame: status (ok / lost), inlier fraction, mean distance to the scan (mm), iterations",
+                "per frame: status (ok / lost), inlier fraction, mean distance to the scan (mm), iterations, note; the \
+                 texture term's vertices (at its last pass), mean |residual| / texture_sigma at the first pass's start \
+                 and the last pass's end, and its mean correction (mm) before and after the fit (0 when it did not run)",
             ),
         ]
     }
@@ -515,7 +521,7 @@ fn photometric_param_decls() -> Vec<ParamDecl> {
             "both",
             "when the texture term runs: on the start before the FFD fit, on its result after, or both (track.toml, \
              3 x 20 frames, mean drift s1 / s2 / s3: both 0.347 / 0.609 / 0.277 mm, after 0.356 / 0.640 / 0.275, \
-             before 0.482 / 0.930 / 0.350, none 0.617 / 1.332 / 0.352): the distance fit slides the surface along \
+             before 0.482 / 0.930 / 0.350, none 0.696 / 1.479 / 0.382, coarse alone 0.848 / 1.803 / 0.381): the distance fit slides the surface along \
              itself as well",
         ),
         ParamDecl::new(

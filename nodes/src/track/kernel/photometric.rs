@@ -296,15 +296,15 @@ impl PhotometricParams {
     }
 }
 
-/// Where vertex `x` with unit normal `n` falls in `frame`: its pixel and the
-/// intensity, gradient (per pixel) there, if it is visible by the module's tests.
+/// The intensity and gradient (per pixel) where vertex `x` with unit normal `n` falls in
+/// `frame`, if it is visible by the module's tests.
 fn observe(
     cam: &Camera,
     frame: &TextureFrame,
     x: [f64; 3],
     n: [f64; 3],
     p: &PhotometricParams,
-) -> Option<([f64; 2], f64, [f64; 2])> {
+) -> Option<(f64, [f64; 2])> {
     let uv = cam.project(x)?;
     let len = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
     let cos = (n[0] * x[0] + n[1] * x[1] + n[2] * x[2]) / len;
@@ -315,7 +315,7 @@ fn observe(
     if !depth.is_finite() || (depth - x[2]).abs() > p.depth_tolerance {
         return None;
     }
-    Some((uv, val, g))
+    Some((val, g))
 }
 
 /// The reference intensity of every vertex of `base` in its first frame, `None`
@@ -327,7 +327,7 @@ pub fn reference(
     normals: &[[f64; 3]],
     p: &PhotometricParams,
 ) -> Vec<Option<f64>> {
-    base.par_iter().zip(normals).map(|(x, n)| observe(cam, frame, *x, *n, p).map(|o| o.1)).collect()
+    base.par_iter().zip(normals).map(|(x, n)| observe(cam, frame, *x, *n, p).map(|o| o.0)).collect()
 }
 
 /// What [`refine`] did.
@@ -405,8 +405,8 @@ pub fn refine(
             .map(|v| {
                 let c = refs[v]?;
                 let x = add(start[v], d[v]);
-                let (uv, val, g) = observe(cam, frame, x, normals[v], p)?;
-                let j = projection_jacobian(cam, x, uv)?;
+                let (val, g) = observe(cam, frame, x, normals[v], p)?;
+                let j = projection_jacobian(cam, x)?;
                 let gv = [
                     (j[0][0] * g[0] + j[1][0] * g[1]) * inv_s,
                     (j[0][1] * g[0] + j[1][1] * g[1]) * inv_s,
@@ -462,7 +462,7 @@ pub fn refine(
         .map(|v| {
             let c = refs[v]?;
             let x = add(start[v], d[v]);
-            observe(cam, frame, x, normals[v], p).map(|o| ((o.1 - c) * inv_s).abs())
+            observe(cam, frame, x, normals[v], p).map(|o| ((o.0 - c) * inv_s).abs())
         })
         .collect();
     let (cnt, sum) = fin.iter().flatten().fold((0usize, 0.0), |(c, s), r| (c + 1, s + r));
@@ -488,7 +488,7 @@ pub fn refine(
 
 /// d(u, v)/d(x, y, z) of the camera projection at `x` (central differences of
 /// 1e-3 mm; the projection is smooth and the step far above rounding).
-fn projection_jacobian(cam: &Camera, x: [f64; 3], _uv: [f64; 2]) -> Option<[[f64; 3]; 2]> {
+fn projection_jacobian(cam: &Camera, x: [f64; 3]) -> Option<[[f64; 3]; 2]> {
     let h = 1e-3;
     let mut j = [[0.0; 3]; 2];
     for a in 0..3 {
