@@ -11,7 +11,7 @@ use crate::io;
 use crate::register::kernel::distance::ScanDistance;
 use crate::register::kernel::fit::vertex_normals;
 use crate::register::kernel::fit::{fit_with_scan, FitParams};
-use crate::register::op::{ffd_param_decls, ffd_params, read_scans, subject_mesh, tracked_mesh_table};
+use crate::register::op::{ffd_param_decls, ffd_params, read_scans, subject_mesh, tracked_mesh_table, ScanFrame};
 use crate::rig::Camera;
 use crate::track::kernel::photometric::{self, PhotometricParams, TextureFrame, TexturedPixel};
 
@@ -190,7 +190,7 @@ impl Op for TrackFine {
         let texture = match inputs.opt("capture") {
             Some(cap) if refine && ctx.params.bool("texture")? => {
                 let rig = crate::capture::op::rig_of(cap, "capture")?;
-                let pixels = read_texture_pixels(inputs.get("points")?, "points")?;
+                let pixels = read_texture_pixels(inputs.get("points")?, "points", &scans)?;
                 Some(Texture {
                     camera: rig.camera,
                     pixels,
@@ -236,24 +236,23 @@ impl Op for TrackFine {
                 (Some(t), Some(f0)) => Some(t.reference(s, f0.frame, b, &faces)?),
                 _ => None,
             };
-            let fit_frame = |start: Vec<[f64; 3]>, frame: u32, scan: &[[f64; 3]]| -> (Vec<[f64; 3]>, FrameQuality) {
+            let fit_frame = |start: Vec<[f64; 3]>, f: &ScanFrame| -> (Vec<[f64; 3]>, FrameQuality) {
                 if !refine {
                     let q =
                         FrameQuality { ok: true, inliers: 1.0, note: "not refined".into(), ..FrameQuality::failed() };
                     return (start, q);
                 }
-                let sd = match ScanDistance::build(scan, &params.distance) {
+                let scan: Vec<[f64; 3]> = f.points.iter().map(|p| p.xyz).collect();
+                let sd = match ScanDistance::build(&scan, &params.distance) {
                     Ok(sd) => sd,
                     Err(e) => return (start, FrameQuality { note: e.to_string(), ..FrameQuality::failed() }),
                 };
                 // A frame the texture term cannot use keeps its start (and says why).
-                let tex_frame = match (&texture, &refs) {
-                    (Some(t), Some(_)) => Some(t.frame(s, frame)),
-                    _ => None,
-                };
-                let (start, tex, tex_note) = match (&texture, &refs, &tex_frame) {
-                    (_, _, Some(Err(e))) => (start, None, e.clone()),
-                    (Some(t), Some(refs), Some(Ok(tf))) if t.before => match t.refine(tf, &start, &faces, refs) {
+                let tex_in = texture.as_ref().zip(refs.as_ref());
+                let tex_frame = tex_in.map(|(t, _)| t.frame(s, f.frame));
+                let (start, tex, tex_note) = match (tex_in, &tex_frame) {
+                    (_, Some(Err(e))) => (start, None, e.clone()),
+                    (Some((t, refs)), Some(Ok(tf))) if t.before => match t.refine(tf, &start, &faces, refs) {
                         Ok((v, rep)) => (v, Some(rep), String::new()),
                         Err(e) => (start, None, e),
                     },
@@ -281,8 +280,8 @@ impl Op for TrackFine {
                         }
                         // The FFD fit slides the surface along itself too: the texture
                         // term's second pass takes that back.
-                        match (&texture, &refs, &tex_frame) {
-                            (Some(t), Some(refs), Some(Ok(tf))) if t.after => {
+                        match (tex_in, &tex_frame) {
+                            (Some((t, refs)), Some(Ok(tf))) if t.after => {
                                 match t.refine(tf, &r.vertices, &faces, refs) {
                                     Ok((v, rep)) => (v, FrameQuality { texture_after: Some(rep), ..q }),
                                     Err(e) => (r.vertices, FrameQuality { note: e, ..q }),
@@ -303,8 +302,7 @@ impl Op for TrackFine {
                         Some((pf, pc)) => carry(pf, &stencils, c, pc),
                         None => carry(b, &stencils, c, &coarse_ref),
                     };
-                    let scan: Vec<[f64; 3]> = f.points.iter().map(|p| p.xyz).collect();
-                    let r = fit_frame(start, f.frame, &scan);
+                    let r = fit_frame(start, f);
                     if r.1.ok {
                         prev = Some((r.0.clone(), c));
                     }
@@ -317,8 +315,7 @@ impl Op for TrackFine {
                     .par_iter()
                     .map(|f| {
                         let start = carry(b, &stencils, coarse_of[&f.frame], &coarse_ref);
-                        let scan: Vec<[f64; 3]> = f.points.iter().map(|p| p.xyz).collect();
-                        fit_frame(start, f.frame, &scan)
+                        fit_frame(start, f)
                     })
                     .collect()
             };
@@ -471,10 +468,13 @@ impl Texture {
 }
 
 /// Every frame's decoded pixels with their intensity, the mean of r, g, b over 255 (an
-/// error naming the port when the points carry no colour).
+/// error naming the port when the points carry no colour). The pixels and depths are
+/// those `read_scans` already parsed from the same table (`scans`); only the colour
+/// columns are read here, row by row in the same order.
 pub fn read_texture_pixels(
     batch: &arrow_array::RecordBatch,
     port: &str,
+    scans: &BTreeMap<String, Vec<ScanFrame>>,
 ) -> Result<BTreeMap<(String, u32), Vec<TexturedPixel>>, OpError> {
     if batch.column_by_name("r").is_none() {
         return Err(OpError::new(format!(
@@ -484,21 +484,23 @@ pub fn read_texture_pixels(
     }
     let subj = io::str_array(batch, port, "subject")?;
     let frame = io::u32_column(batch, port, "frame")?;
-    let u = io::f64_column(batch, port, "u")?;
-    let v = io::f64_column(batch, port, "v")?;
-    let z = io::f64_column(batch, port, "z")?;
     let rgb = [io::f64_column(batch, port, "r")?, io::f64_column(batch, port, "g")?, io::f64_column(batch, port, "b")?];
-    let mut out = BTreeMap::new();
+    let mut out: BTreeMap<(String, u32), Vec<TexturedPixel>> = BTreeMap::new();
     for (a, b) in io::key_runs(subj, &frame) {
-        let px: Vec<TexturedPixel> = (a..b)
-            .map(|i| TexturedPixel {
-                u: u[i].max(0.0) as u32,
-                v: v[i].max(0.0) as u32,
-                z: z[i],
-                intensity: (rgb[0][i] + rgb[1][i] + rgb[2][i]) / (3.0 * 255.0),
-            })
-            .collect();
-        out.entry((subj.value(a).to_string(), frame[a])).or_insert_with(Vec::new).extend(px);
+        let key = (subj.value(a).to_string(), frame[a]);
+        let points = &scans
+            .get(&key.0)
+            .and_then(|fr| fr.iter().find(|f| f.frame == key.1))
+            .ok_or_else(|| OpError::new(format!("input `{port}`: subject {} frame {} was not read", key.0, key.1)))?
+            .points;
+        let px = out.entry(key).or_default();
+        let done = px.len();
+        px.extend((a..b).zip(&points[done..]).map(|(i, p)| TexturedPixel {
+            u: p.u.max(0.0) as u32,
+            v: p.v.max(0.0) as u32,
+            z: p.xyz[2],
+            intensity: (rgb[0][i] + rgb[1][i] + rgb[2][i]) / (3.0 * 255.0),
+        }));
     }
     Ok(out)
 }

@@ -114,7 +114,8 @@ impl TextureFrame {
         // Normalised convolution: `support` is the fraction of the kernel's weight on
         // decoded pixels, so one- and two-pixel dropouts are filled from around them.
         let (value, support) = if sigma_px > 0.0 {
-            let num = blur(&mul(&raw, &mask), width, height, sigma_px);
+            // `raw` is already zero off the decoded pixels.
+            let num = blur(&raw, width, height, sigma_px);
             let den = blur(&mask, width, height, sigma_px);
             let full = blur(&vec![1.0f32; n], width, height, sigma_px);
             let value = num.iter().zip(&den).map(|(a, b)| if *b > 1e-6 { a / b } else { 0.0 }).collect();
@@ -199,10 +200,6 @@ impl TextureFrame {
         let near = (u.round() as usize).min(self.width - 1) + (v.round() as usize).min(self.height - 1) * self.width;
         Some((val, g, self.depth[near] as f64))
     }
-}
-
-fn mul(a: &[f32], b: &[f32]) -> Vec<f32> {
-    a.iter().zip(b).map(|(x, y)| x * y).collect()
 }
 
 /// Separable Gaussian blur (kernel truncated at 3 sigma, zero outside the image).
@@ -574,18 +571,10 @@ fn mat_vec(m: &[[f64; 3]; 3], x: [f64; 3]) -> [f64; 3] {
     [dot(m[0], x), dot(m[1], x), dot(m[2], x)]
 }
 
+/// The inverse of a 3 x 3 block (`None` when singular).
 fn inverse3(m: &[[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
-    let c = |i: usize, j: usize| {
-        let (i1, i2) = ((i + 1) % 3, (i + 2) % 3);
-        let (j1, j2) = ((j + 1) % 3, (j + 2) % 3);
-        m[i1][j1] * m[i2][j2] - m[i1][j2] * m[i2][j1]
-    };
-    let det = m[0][0] * c(0, 0) + m[0][1] * c(0, 1) + m[0][2] * c(0, 2);
-    if !det.is_finite() || det.abs() <= 1e-300 {
-        return None;
-    }
-    // The inverse is the adjugate (transposed cofactors) over the determinant.
-    Some(std::array::from_fn(|r| std::array::from_fn(|col| c(col, r) / det)))
+    let inv = nalgebra::Matrix3::from_fn(|i, j| m[i][j]).try_inverse()?;
+    Some(std::array::from_fn(|i| std::array::from_fn(|j| inv[(i, j)])))
 }
 
 #[cfg(test)]
