@@ -1,7 +1,9 @@
 //! Hot kernels of the stages, on the sizes the issues name:
 //! - rendering one 512 x 512 image of the ICT face through the default rig (issue 3);
 //! - decoding one 512 x 512 3-D frame, spatial (the paper's single 3-step set with the
-//!   marker) and temporal (two sets) (issue 4);
+//!   marker) and temporal (two sets) (issue 4), one frame at a time (latency) and as a
+//!   stream of 8 frames decoded in parallel the way `fringe.decode` decodes a sequence
+//!   (throughput, in frames/s);
 //! - LLE of 150 frames x 24,000 and of 10,000 frames x 300 dimensions, and the GRBF fit
 //!   of 3 subjects at d = 24,000 (issue 7; tools/bench_sklearn.py times scikit-learn and
 //!   scipy on the same inputs, results in tools/bench_learn_result.txt);
@@ -14,11 +16,12 @@
 //! `cargo bench --bench kernels`. Figures depend on the machine's load: this is a
 //! 2-core machine.
 
-use criterion::{criterion_group, criterion_main, Criterion};
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use faceflow_nodes::fringe::kernel::synthetic::{render, truth, Scene, Surface};
 use faceflow_nodes::fringe::kernel::{DecodeConfig, Decoder, UnwrapMethod};
 use faceflow_nodes::render::kernel::{ImageModel, MeshScene, Renderer};
 use faceflow_nodes::rig::{FringeSet, Rig};
+use rayon::prelude::*;
 
 /// The ICT neutral face toward the camera at 700 mm (ICT +y up, +z toward the viewer):
 /// vertices, triangles, grey and colour albedo.
@@ -71,6 +74,25 @@ fn bench_decode(c: &mut Criterion) {
     c.bench_function("decode_512x512_temporal_two_sets", |b| {
         b.iter(|| std::hint::black_box(dec2.decode(&refs2, 0).unwrap()))
     });
+
+    // A stream: `fringe.decode` decodes a sequence's windows in parallel (each window
+    // also runs its own parallel passes). The same frame 8 times stands for 8 windows.
+    const STREAM: usize = 8;
+    let mut g = c.benchmark_group("decode_stream_8_frames");
+    g.throughput(Throughput::Elements(STREAM as u64));
+    g.bench_function("spatial_marker", |b| {
+        b.iter(|| {
+            let out: Vec<_> = (0..STREAM).into_par_iter().map(|_| dec.decode(&refs, 0).unwrap()).collect();
+            std::hint::black_box(out)
+        })
+    });
+    g.bench_function("temporal_two_sets", |b| {
+        b.iter(|| {
+            let out: Vec<_> = (0..STREAM).into_par_iter().map(|_| dec2.decode(&refs2, 0).unwrap()).collect();
+            std::hint::black_box(out)
+        })
+    });
+    g.finish();
 }
 
 /// The closed-form data of `nodes/examples/bench_learn.rs` and `tools/bench_sklearn.py`
