@@ -18,13 +18,14 @@ impl Op for FringeDecode {
         "Decodes a capture into 3-D points (paper §2): N-step wrapped phase (any N >= 3) with offset, modulation and a \
          validity mask; unwrapping either temporal (hierarchical over all frequency sets) or spatial (quality-guided, \
          Herráez et al. 2002, union-find merging) with the absolute fringe order from the cross marker, found along its \
-         epipolar line, or from the working-distance prior; groups neither reaches are dropped, never guessed; \
+         epipolar line (in a frame where it is not, near a neighbouring frame's cross, on its vertical arms alone: \
+         `marker_hint_frames`), or from the working-distance prior; groups neither reaches are dropped, never guessed; \
          triangulation of the undistorted camera ray with the projector's plane of constant column. Block windows (P \
          consecutive images per 3-D frame, the paper's 40 Hz) or sliding windows (every image with the P - 1 before it, \
          120 Hz). Colour from the texture image when `textures` is connected. No NaN or infinite coordinate leaves."
     }
     fn version(&self) -> u32 {
-        6
+        7
     }
     fn params(&self) -> Vec<ParamDecl> {
         let d = DecodeConfig::default();
@@ -38,6 +39,12 @@ impl Op for FringeDecode {
             ParamDecl::new("max_phase_step", ParamTy::Float { min: Some(0.0), max: None }, d.spatial.max_phase_step as f64, "spatial: mask pixels whose wrapped phase jumps more than this (rad) to a neighbour (grazing silhouettes); >= pi gives plain Herráez"),
             ParamDecl::new("min_group_size", ParamTy::Int { min: Some(1), max: None }, d.spatial.min_group_size as i64, "spatial: smaller unwrapped groups are dropped"),
             ParamDecl::new("unresolved", ParamTy::Choice(vec!["drop", "prior"]), "drop", "spatial: groups the marker does not reach are dropped, or placed by the working-distance prior"),
+            ParamDecl::new(
+                "marker_hint_frames",
+                ParamTy::Int { min: Some(0), max: None },
+                3,
+                "a 3-D frame whose cross is not found is searched again near the cross of the nearest frame at most this many frames away whose search found it, on the cross's vertical arms alone (the horizontal ones can lie in a shadow below the nose), under the same phase check; column marker_hint in stats; 0 turns this off",
+            ),
             ParamDecl::new(
                 "despeckle_mm",
                 ParamTy::Float { min: Some(0.0), max: None },
@@ -65,7 +72,7 @@ impl Op for FringeDecode {
                 "points",
                 "3-D points; extra columns `image` (the window's middle camera image) and, with textures, r, g, b",
             ),
-            PortDecl::new("stats", "table", "per 3-D frame: valid pixels, groups (marker, prior, dropped), points; the accepted cross marker's camera position, contrast and phase residual (rad), null when none"),
+            PortDecl::new("stats", "table", "per 3-D frame: valid pixels, groups (marker, prior, dropped), points; the accepted cross marker's camera position, contrast, phase residual (rad) and whether it was found from a neighbouring frame's cross (marker_hint), null when none"),
         ]
     }
     fn partition(&self) -> Partition {
@@ -116,14 +123,32 @@ impl Op for FringeDecode {
                 )));
             }
             let starts = window_starts(images.len(), per_block, mode);
-            let decoded: Vec<_> = starts
+            let window =
+                |s: usize| -> Vec<&[u16]> { images[s..s + per_block].iter().map(|im| im.data.as_slice()).collect() };
+            let failed = |s: usize, e: super::kernel::DecodeError| {
+                OpError::new(format!("subject {subject} frame at image {s}: {e}"))
+            };
+            let mut decoded: Vec<_> = starts
                 .par_iter()
-                .map(|&s| {
-                    let window: Vec<&[u16]> = images[s..s + per_block].iter().map(|im| im.data.as_slice()).collect();
-                    dec.decode(&window, s)
-                        .map_err(|e| OpError::new(format!("subject {subject} frame at image {s}: {e}")))
+                .map(|&s| dec.decode(&window(s), s).map_err(|e| failed(s, e)))
+                .collect::<Result<_, _>>()?;
+            // A frame whose cross was not found is searched again near the cross of the
+            // nearest frame (within marker_hint_frames) whose search found it.
+            let found: Vec<Option<usize>> =
+                decoded.iter().map(|d| d.stats.marker.as_ref().map(|m| m.candidate_index())).collect();
+            let hints = marker_hints(&found, p.usize("marker_hint_frames")?);
+            let again: Vec<(usize, super::kernel::Decoded)> = hints
+                .par_iter()
+                .map(|&(f, hint)| {
+                    let s = starts[f];
+                    dec.decode_hinted(&window(s), s, Some(hint)).map(|d| (f, d)).map_err(|e| failed(s, e))
                 })
                 .collect::<Result<_, _>>()?;
+            for (f, d) in again {
+                if d.stats.marker.is_some() {
+                    decoded[f] = d;
+                }
+            }
             let despeckle = p.f64("despeckle_mm")?;
             let (w, h) = (rig.camera.width as usize, rig.camera.height as usize);
             for (f, (d, &s)) in decoded.iter().zip(&starts).enumerate() {
@@ -160,6 +185,7 @@ impl Op for FringeDecode {
                         .marker
                         .as_ref()
                         .map(|m| [m.camera_uv[0], m.camera_uv[1], m.contrast as f64, m.phase_residual]),
+                    d.stats.marker.as_ref().map(|m| m.from_hint),
                 ));
             }
         }
@@ -314,16 +340,43 @@ impl Cols {
                 ("marker_v", marker_col(s, 1)),
                 ("marker_contrast", marker_col(s, 2)),
                 ("marker_residual", marker_col(s, 3)),
+                (
+                    "marker_hint",
+                    std::sync::Arc::new(arrow_array::BooleanArray::from(s.iter().map(|x| x.10).collect::<Vec<_>>())),
+                ),
             ],
-            &["marker_u", "marker_v", "marker_contrast", "marker_residual"],
+            &["marker_u", "marker_v", "marker_contrast", "marker_residual", "marker_hint"],
         );
         Outputs::from([("points".into(), io::table(c)), ("stats".into(), stats)])
     }
 }
 
 /// One row of the stats table: subject, frame, first image, valid pixels, groups,
-/// marker / prior / dropped groups, points, accepted marker (u, v, contrast, residual).
-type StatsRow = (String, u32, u32, usize, usize, usize, usize, usize, usize, Option<[f64; 4]>);
+/// marker / prior / dropped groups, points, accepted marker (u, v, contrast, residual)
+/// and whether it was found from a neighbouring frame's.
+type StatsRow = (String, u32, u32, usize, usize, usize, usize, usize, usize, Option<[f64; 4]>, Option<bool>);
+
+/// The frames of one subject's decoded sequence to search again for the cross, each with
+/// its hint, from `found` (per frame, the candidate of the cross its own search found):
+/// the candidate of the nearest frame at most `max_gap` frames away that found one (the
+/// earlier one on a tie). Only direct finds are hints, so a hint never rests on another.
+fn marker_hints(found: &[Option<usize>], max_gap: usize) -> Vec<(usize, usize)> {
+    let direct: Vec<(usize, usize)> = found.iter().enumerate().filter_map(|(f, c)| c.map(|c| (f, c))).collect();
+    if max_gap == 0 {
+        return Vec::new();
+    }
+    (0..found.len())
+        .filter(|&f| found[f].is_none())
+        .filter_map(|f| {
+            direct
+                .iter()
+                .map(|&(g, c)| (f.abs_diff(g), c))
+                .filter(|&(gap, _)| gap <= max_gap)
+                .min_by_key(|&(gap, _)| gap)
+                .map(|(_, c)| (f, c))
+        })
+        .collect()
+}
 
 /// Column `k` of the accepted marker (u, v, contrast, phase residual) per 3-D frame,
 /// null where no cross was accepted.
@@ -337,6 +390,16 @@ fn marker_col(s: &[StatsRow], k: usize) -> arrow_array::ArrayRef {
 mod tests {
     use super::super::kernel::Points;
     use super::*;
+
+    #[test]
+    fn a_frame_without_its_cross_takes_the_nearest_direct_find_within_the_gap() {
+        let found = [Some(10), None, None, None, Some(20), None, None, None, None, None];
+        // Frame 1 is nearer to frame 0, 3 nearer to 4, 2 ties (the earlier frame's); 5-7
+        // take frame 4's; 8 and 9 are more than 3 frames from any find.
+        assert_eq!(marker_hints(&found, 3), vec![(1, 10), (2, 10), (3, 20), (5, 20), (6, 20), (7, 20)]);
+        assert_eq!(marker_hints(&found, 0), vec![]);
+        assert_eq!(marker_hints(&[None, None], 5), vec![]);
+    }
 
     /// A tilted plane of points on a 40 x 40 grid with an island of 30 wrong-depth
     /// points and 3 single wrong pixels.

@@ -79,6 +79,10 @@ pub struct MarkerParams {
     /// cross agreed within 0.27 on every frame of the synthetic faces, a false one
     /// lands anywhere in (-pi, pi].
     pub max_phase_residual: f64,
+    /// How far (camera pixels along the epipolar line) [`MarkerSearch::find_near`] looks
+    /// from another frame's cross. Default 6: the cross of the synthetic sequences moves
+    /// under a pixel per frame, and a hint may come from a few frames away.
+    pub hint_radius_px: f64,
 }
 
 impl Default for MarkerParams {
@@ -92,6 +96,7 @@ impl Default for MarkerParams {
             lit_ratio: 0.5,
             max_candidates: 8,
             max_phase_residual: 0.6,
+            hint_radius_px: 6.0,
         }
     }
 }
@@ -111,6 +116,9 @@ pub struct MarkerHit {
     /// Marker phase minus its group's phase along the vertical arm, after removing the
     /// order, radians (NaN until [`MarkerSearch::group_order`] ran).
     pub phase_residual: f64,
+    /// Found by [`MarkerSearch::find_near`] from another frame's cross, on its vertical
+    /// arms alone, rather than by the search along the whole epipolar line.
+    pub from_hint: bool,
     /// The candidate, and the darkness and lit thresholds its quadrants gave.
     candidate: usize,
     dark: f32,
@@ -175,6 +183,23 @@ fn projector_point(pr: &Projector, uv: [f64; 2], q: f64) -> [f64; 3] {
         r[0][1] * d[0] + r[1][1] * d[1] + r[2][1] * d[2],
         r[0][2] * d[0] + r[1][2] * d[1] + r[2][2] * d[2],
     ]
+}
+
+impl MarkerHit {
+    /// Index of the candidate position along the epipolar line (a hint for
+    /// [`MarkerSearch::find_near`] in a neighbouring frame).
+    pub fn candidate_index(&self) -> usize {
+        self.candidate
+    }
+}
+
+/// Which arms [`MarkerSearch::judge`] scores.
+#[derive(Clone, Copy, PartialEq)]
+enum Arms {
+    /// All four; one may be unobserved.
+    All,
+    /// The vertical two; one may be unobserved (the horizontal ones may lie in shadow).
+    Vertical,
 }
 
 impl MarkerSearch {
@@ -291,7 +316,7 @@ impl MarkerSearch {
         if !self.fits(map) {
             return vec![f32::NEG_INFINITY; self.candidates.len()];
         }
-        self.candidates.iter().map(|c| self.judge(c, map, params, false).score).collect()
+        self.candidates.iter().map(|c| self.judge(c, map, params, Arms::All, false).score).collect()
     }
 
     /// True when `map` has this search's camera size.
@@ -330,7 +355,7 @@ impl MarkerSearch {
     /// Score of one candidate (see [`MarkerSearch::scores`]), its darkness and lit
     /// thresholds and, with `locate`, the camera column where its vertical arm crosses
     /// the epipolar line.
-    fn judge(&self, c: &Candidate, map: &PhaseMap, params: &MarkerParams, locate: bool) -> Judged {
+    fn judge(&self, c: &Candidate, map: &PhaseMap, params: &MarkerParams, arms: Arms, locate: bool) -> Judged {
         let w = self.width;
         let (offset, valid) = (&map.offset, &map.mask);
         let gamma = |p: usize| map.gamma(p);
@@ -393,7 +418,11 @@ impl MarkerSearch {
         // most two arms.
         let mut worst = 0f32;
         let mut unobserved = 0;
-        for arm in &c.arms {
+        let judged = match arms {
+            Arms::All => &c.arms[..],
+            Arms::Vertical => &c.arms[2..],
+        };
+        for arm in judged {
             let mut vals = [f32::INFINITY; 4];
             let mut seen = 0;
             for (s, win) in arm {
@@ -482,33 +511,81 @@ impl MarkerSearch {
             .map(|(score, ci)| {
                 // Move to where the vertical arm crosses the line: the score's plateau
                 // is as wide as the arms' search windows, the crossing is sharp.
-                let Judged { crossing, dark, lit, .. } = self.judge(&self.candidates[ci], map, params, true);
-                let ci = match crossing {
-                    Some(u) => {
-                        let (lo, hi) = (ci.saturating_sub(64), (ci + 64).min(self.candidates.len() - 1));
-                        (lo..=hi)
-                            .min_by(|&a, &b| {
-                                let da = (self.candidates[a].centre[0] as f64 - u).abs();
-                                let db = (self.candidates[b].centre[0] as f64 - u).abs();
-                                da.total_cmp(&db).then(a.cmp(&b))
-                            })
-                            .unwrap_or(ci)
-                    }
-                    None => ci,
-                };
-                let c = &self.candidates[ci];
-                MarkerHit {
-                    camera_uv: [c.centre[0] as f64, c.centre[1] as f64],
-                    depth: c.depth,
-                    contrast: score,
-                    radius: c.radius,
-                    phase_residual: f64::NAN,
-                    candidate: ci,
-                    dark,
-                    lit,
-                }
+                let Judged { crossing, dark, lit, .. } = self.judge(&self.candidates[ci], map, params, Arms::All, true);
+                self.hit(self.to_crossing(ci, crossing), score, dark, lit, false)
             })
             .collect()
+    }
+
+    /// The candidate within 64 of `ci` nearest to where the vertical arm crosses the
+    /// epipolar line (`ci` itself when that is unknown).
+    fn to_crossing(&self, ci: usize, crossing: Option<f64>) -> usize {
+        let Some(u) = crossing else { return ci };
+        let (lo, hi) = (ci.saturating_sub(64), (ci + 64).min(self.candidates.len() - 1));
+        (lo..=hi)
+            .min_by(|&a, &b| {
+                let da = (self.candidates[a].centre[0] as f64 - u).abs();
+                let db = (self.candidates[b].centre[0] as f64 - u).abs();
+                da.total_cmp(&db).then(a.cmp(&b))
+            })
+            .unwrap_or(ci)
+    }
+
+    fn hit(&self, ci: usize, contrast: f32, dark: f32, lit: f32, from_hint: bool) -> MarkerHit {
+        let c = &self.candidates[ci];
+        MarkerHit {
+            camera_uv: [c.centre[0] as f64, c.centre[1] as f64],
+            depth: c.depth,
+            contrast,
+            radius: c.radius,
+            phase_residual: f64::NAN,
+            from_hint,
+            candidate: ci,
+            dark,
+            lit,
+        }
+    }
+
+    /// Candidate crosses near candidate `hint` (another frame's accepted cross, see
+    /// [`MarkerHit::candidate_index`]), within `hint_radius_px` along the epipolar line,
+    /// nearest first, judged on the vertical arms alone: for a frame where [`find`]
+    /// gets nothing because the horizontal arms lie in shadow (a nostril's, below the
+    /// nose). Each reaches `min_contrast` on those arms, and is moved to where its
+    /// vertical arm crosses the line. The vertical arm alone fixes the order (see
+    /// [`group_order`]); with the whole line to choose from it would be too easily
+    /// matched by any dark lit streak, so the hint is what makes it safe, together with
+    /// the phase check the caller still applies.
+    ///
+    /// [`find`]: MarkerSearch::find
+    /// [`group_order`]: MarkerSearch::group_order
+    pub fn find_near(&self, map: &PhaseMap, params: &MarkerParams, hint: usize) -> Vec<MarkerHit> {
+        if !self.fits(map) || hint >= self.candidates.len() {
+            return Vec::new();
+        }
+        let at = self.candidates[hint].centre;
+        let near = |ci: usize| {
+            let c = self.candidates[ci].centre;
+            (((c[0] - at[0]).powi(2) + (c[1] - at[1]).powi(2)) as f64).sqrt()
+        };
+        let mut order: Vec<usize> =
+            (0..self.candidates.len()).filter(|&ci| near(ci) <= params.hint_radius_px).collect();
+        order.sort_by(|&a, &b| near(a).total_cmp(&near(b)).then(a.cmp(&b)));
+        let mut hits: Vec<MarkerHit> = Vec::new();
+        for ci in order {
+            let j = self.judge(&self.candidates[ci], map, params, Arms::Vertical, true);
+            if j.score < params.min_contrast {
+                continue;
+            }
+            let at = self.to_crossing(ci, j.crossing);
+            if hits.iter().any(|h| h.candidate == at) {
+                continue;
+            }
+            hits.push(self.hit(at, j.score, j.dark, j.lit, true));
+            if hits.len() >= params.max_candidates {
+                break;
+            }
+        }
+        hits
     }
 
     /// Order offset (multiple of 2 pi to add to the group's relative order) for the

@@ -344,6 +344,21 @@ impl Decoder {
     /// (all dark, saturated, or inconsistent with the calibration) give an empty or
     /// reduced point set, with the reasons counted in [`DecodeStats`].
     pub fn decode<T: Sample>(&self, images: &[&[T]], first_image: usize) -> Result<Decoded, DecodeError> {
+        self.decode_hinted(images, first_image, None)
+    }
+
+    /// [`decode`](Self::decode), and where the search along the epipolar line accepts no
+    /// cross, a second search near candidate `hint` (another frame's accepted cross,
+    /// [`MarkerHit::candidate_index`]) on the cross's vertical arms alone
+    /// ([`MarkerSearch::find_near`]), under the same phase check. A sequence decoder
+    /// passes the cross of a neighbouring frame: the horizontal arms can fall into a
+    /// shadow for a few frames while the vertical one stays lit.
+    pub fn decode_hinted<T: Sample>(
+        &self,
+        images: &[&[T]],
+        first_image: usize,
+        hint: Option<usize>,
+    ) -> Result<Decoded, DecodeError> {
         self.check(images)?;
         let mut stats = DecodeStats::default();
         let (w, h) = (self.tri.width, self.tri.height);
@@ -354,7 +369,7 @@ impl Decoder {
                 let s = self.spatial_set;
                 let m = self.phase_of(images, first_image, s)?;
                 stats.valid_pixels = m.mask.iter().filter(|&&b| b).count();
-                let (order, valid) = self.spatial_absolute(&m, s, &mut stats)?;
+                let (order, valid) = self.spatial_absolute(&m, s, hint, &mut stats)?;
                 (m, order, valid)
             }
             UnwrapMethod::Temporal => {
@@ -379,7 +394,7 @@ impl Decoder {
                 } else {
                     let mut m0 = maps[0].clone();
                     m0.mask = mask.clone();
-                    let (o, v) = self.spatial_absolute(&m0, c, &mut stats)?;
+                    let (o, v) = self.spatial_absolute(&m0, c, hint, &mut stats)?;
                     mask = v;
                     o
                 };
@@ -412,11 +427,13 @@ impl Decoder {
         Ok(Decoded { points, stats })
     }
 
-    /// Spatial unwrapping of set `s` (using `m.mask`) plus absolute orders.
+    /// Spatial unwrapping of set `s` (using `m.mask`) plus absolute orders; `hint` as in
+    /// [`decode_hinted`](Self::decode_hinted).
     fn spatial_absolute(
         &self,
         m: &PhaseMap,
         s: usize,
+        hint: Option<usize>,
         stats: &mut DecodeStats,
     ) -> Result<(Vec<i32>, Vec<bool>), DecodeError> {
         let (w, h) = (m.width, m.height);
@@ -425,8 +442,17 @@ impl Decoder {
         let mut offset: Vec<Option<i32>> = vec![None; g.sizes.len()];
         let set = &self.rig.fringes[s];
         if let Some(search) = &self.search[s] {
-            // The best-scoring candidate whose group phase agrees with the marker's.
-            for mut hit in search.find(m, &self.cfg.marker) {
+            // The best-scoring candidate whose group phase agrees with the marker's; then,
+            // with a hint, the nearest such candidate on the vertical arms alone.
+            let found = search.find(m, &self.cfg.marker);
+            let near = || match hint {
+                Some(h) => search.find_near(m, &self.cfg.marker, h),
+                None => Vec::new(),
+            };
+            for mut hit in found.into_iter().chain(std::iter::once_with(near).flatten()) {
+                if stats.marker.is_some() {
+                    break;
+                }
                 let Some((label, k, residual)) = search.group_order(&hit, m, &g, &self.cfg.marker) else {
                     continue;
                 };
@@ -435,7 +461,6 @@ impl Decoder {
                     offset[label as usize] = Some(k);
                     stats.groups_marker = 1;
                     stats.marker = Some(hit);
-                    break;
                 }
             }
         }

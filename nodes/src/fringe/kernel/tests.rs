@@ -369,3 +369,59 @@ fn marker_search_rejects_shadow_and_out_of_phase_decoys() {
     let (rms, mx, n) = errors(&out.points, &sphere());
     assert!(n > 100_000 && rms <= 0.05 && mx < 1.0, "{n} points, rms {rms}, max {mx}");
 }
+
+#[test]
+fn a_cross_whose_horizontal_arms_lie_in_shadow_is_found_from_a_hint_and_only_there() {
+    // A shadow band over the horizontal arms (a nostril's, below the nose), clear of the
+    // vertical arms' samples (from 0.35 half arms out): the search along
+    // the epipolar line finds no cross, the search near the cross of another frame
+    // finds it on its vertical arms and gives the same order; a hint far from it
+    // invents none.
+    let rig = Rig::default_synthetic();
+    let scene = Scene::new(sphere()).noisy();
+    let t = truth(&rig, &scene);
+    let mut ims = render(&rig, &scene, &t, 0, 3);
+    let w = rig.camera.width as usize;
+    let dec = Decoder::new(&rig, &DecodeConfig::default()).unwrap();
+    let clean = dec.decode(&refs(&ims), 0).unwrap();
+    let hit = clean.stats.marker.clone().expect("the cross is found in the clean frame");
+    assert!(!hit.from_hint);
+    let (cu, cv) = (hit.camera_uv[0].round() as usize, hit.camera_uv[1].round() as usize);
+    let reach = hit.radius.ceil() as usize + 4;
+    let ambient = (0.02 * rig.full_scale()).round() as u16;
+    for j in cv - 2..=cv + 2 {
+        for i in cu - reach..=cu + reach {
+            for im in ims.iter_mut() {
+                im[j * w + i] = ambient;
+            }
+        }
+    }
+    let plain = dec.decode(&refs(&ims), 0).unwrap();
+    assert!(plain.stats.marker.is_none(), "{:?}", plain.stats.marker);
+    assert_eq!(plain.stats.groups_marker, 0);
+
+    let hinted = dec.decode_hinted(&refs(&ims), 0, Some(hit.candidate_index())).unwrap();
+    let h = hinted.stats.marker.clone().expect("found from the hint");
+    assert!(h.from_hint);
+    assert!(
+        (h.camera_uv[0] - hit.camera_uv[0]).abs() < 1.5 && (h.camera_uv[1] - hit.camera_uv[1]).abs() < 1.0,
+        "{h:?}"
+    );
+    assert!(h.phase_residual.abs() < 0.3, "{h:?}");
+    let (rms, mx, n) = errors(&hinted.points, &sphere());
+    assert!(n > 100_000 && rms <= 0.05 && mx < 1.0, "{n} points, rms {rms}, max {mx}");
+    // With or without the shadow, the same order: the points outside the shadow agree.
+    assert!((n as f64) > 0.99 * clean.points.len() as f64, "{n} of {}", clean.points.len());
+
+    // A hint 60 pixels along the epipolar line from the cross: no vertical arm there.
+    let search = dec.search[0].as_ref().unwrap();
+    let far = (0..search.len())
+        .find(|&c| {
+            let (uv, _) = search.candidate(c);
+            (uv[0] - hit.camera_uv[0]).abs() > 60.0 && (uv[0] - hit.camera_uv[0]).abs() < 62.0
+        })
+        .expect("a candidate 60 px away");
+    let wrong = dec.decode_hinted(&refs(&ims), 0, Some(far)).unwrap();
+    assert!(wrong.stats.marker.is_none(), "{:?}", wrong.stats.marker);
+    assert!(wrong.points.is_empty(), "{} points without an order", wrong.points.len());
+}
