@@ -94,8 +94,8 @@ impl Op for TrackFine {
             ParamDecl::new(
                 "prior_weight",
                 ParamTy::Float { min: Some(0.0), max: None },
-                0.3,
-                "weight (1/mm^2) of the prior that keeps the FFD near its start, w |d|^2 / n over the active control displacements: the distance data see motion along the normals only, so without it the fit may slide the surface along itself. paper.toml, 3 x 150 frames, mean drift / worst frame / morph end points' worst frame (lambda = 0): 0.03 gives 0.49 mm / - / -, 0.1 gives 0.451 / 1.96 / 0.56 mm, 0.3 gives 0.424 / 2.14 / 0.07 mm, 1.0 gives 0.422 / 2.35 / 0.94 mm (with lambda = 1e-8): larger weights keep the rest frames steadier but hold the apex back",
+                0.1,
+                "weight (1/mm^2) of the prior that keeps the FFD near its start, w |d|^2 / n over the active control displacements: the distance data see motion along the normals only, so without it the fit may slide the surface along itself. With the texture term (v5), paper.toml, 3 x 150 frames, mean drift / worst frame / max: 0.1 gives 0.270 / 0.75 / 7.5 mm, 0.3 gives 0.270 / 0.84 / 8.2 mm; track.toml, mean drift s1 / s2 / s3: 0.03 gives 0.348 / 0.507 / 0.305 mm, 0.1 gives 0.332 / 0.544 / 0.281, 0.3 gives 0.347 / 0.612 / 0.277, 1.0 gives 0.381 / 0.732 / 0.279, 0 diverges (1.0-1.1 mm): larger weights keep the rest frames steadier (paper.toml's last 50 frames 0.177-0.252 mm at 0.3, 0.185-0.264 at 0.1) but hold the apex back. Without the texture term (v4) 0.3 was best (0.424 / 2.14 mm on paper.toml against 0.451 / 1.96 at 0.1)",
             ),
             ParamDecl::new(
                 "refine",
