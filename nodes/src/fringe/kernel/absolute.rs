@@ -413,9 +413,11 @@ impl MarkerSearch {
             let (x0, x1) = row_window(s, win);
             judge(&mut (x0..=x1).map(|x| row + x))
         };
-        // Every arm must be dark where it is lit; one arm may be unobserved
-        // (in shadow), none may be bright. A dark line or edge darkens at
-        // most two arms.
+        // Every judged arm (all four, or the vertical two for a search from a
+        // hint) must be dark where it is lit; one of them may be unobserved (in
+        // shadow), none may be bright. A dark line or edge darkens at most two
+        // of the four arms, which is why the vertical two alone are judged only
+        // near another frame's cross.
         let mut worst = 0f32;
         let mut unobserved = 0;
         let judged = match arms {
