@@ -3,7 +3,7 @@
 use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Partition, PortDecl, RunCtx};
 use rayon::prelude::*;
 
-use super::kernel::{window_starts, DecodeConfig, Decoder, Unresolved, UnwrapMethod, WindowMode};
+use super::kernel::{window_starts, DecodeConfig, Decoder, MarkerHit, Unresolved, UnwrapMethod, WindowMode};
 use crate::capture::op::{images_of, rig_of, textures_of};
 use crate::io;
 
@@ -181,11 +181,7 @@ impl Op for FringeDecode {
                     d.stats.groups_prior,
                     d.stats.groups_dropped,
                     pts.u.len(),
-                    d.stats
-                        .marker
-                        .as_ref()
-                        .map(|m| [m.camera_uv[0], m.camera_uv[1], m.contrast as f64, m.phase_residual]),
-                    d.stats.marker.as_ref().map(|m| m.from_hint),
+                    d.stats.marker.clone(),
                 ));
             }
         }
@@ -336,13 +332,15 @@ impl Cols {
                 ("groups_prior", io::u32s(s.iter().map(|x| x.6 as u32))),
                 ("groups_dropped", io::u32s(s.iter().map(|x| x.7 as u32))),
                 ("points", io::u32s(s.iter().map(|x| x.8 as u32))),
-                ("marker_u", marker_col(s, 0)),
-                ("marker_v", marker_col(s, 1)),
-                ("marker_contrast", marker_col(s, 2)),
-                ("marker_residual", marker_col(s, 3)),
+                ("marker_u", marker_col(s, |m| m.camera_uv[0])),
+                ("marker_v", marker_col(s, |m| m.camera_uv[1])),
+                ("marker_contrast", marker_col(s, |m| m.contrast as f64)),
+                ("marker_residual", marker_col(s, |m| m.phase_residual)),
                 (
                     "marker_hint",
-                    std::sync::Arc::new(arrow_array::BooleanArray::from(s.iter().map(|x| x.10).collect::<Vec<_>>())),
+                    std::sync::Arc::new(arrow_array::BooleanArray::from(
+                        s.iter().map(|x| x.9.as_ref().map(|m| m.from_hint)).collect::<Vec<_>>(),
+                    )),
                 ),
             ],
             &["marker_u", "marker_v", "marker_contrast", "marker_residual", "marker_hint"],
@@ -352,9 +350,8 @@ impl Cols {
 }
 
 /// One row of the stats table: subject, frame, first image, valid pixels, groups,
-/// marker / prior / dropped groups, points, accepted marker (u, v, contrast, residual)
-/// and whether it was found from a neighbouring frame's.
-type StatsRow = (String, u32, u32, usize, usize, usize, usize, usize, usize, Option<[f64; 4]>, Option<bool>);
+/// marker / prior / dropped groups, points, the accepted marker.
+type StatsRow = (String, u32, u32, usize, usize, usize, usize, usize, usize, Option<MarkerHit>);
 
 /// The frames of one subject's decoded sequence to search again for the cross, each with
 /// its hint, from `found` (per frame, the candidate of the cross its own search found):
@@ -378,11 +375,10 @@ fn marker_hints(found: &[Option<usize>], max_gap: usize) -> Vec<(usize, usize)> 
         .collect()
 }
 
-/// Column `k` of the accepted marker (u, v, contrast, phase residual) per 3-D frame,
-/// null where no cross was accepted.
-fn marker_col(s: &[StatsRow], k: usize) -> arrow_array::ArrayRef {
+/// One value of the accepted marker per 3-D frame, null where no cross was accepted.
+fn marker_col(s: &[StatsRow], value: impl Fn(&MarkerHit) -> f64) -> arrow_array::ArrayRef {
     std::sync::Arc::new(arrow_array::Float64Array::from(
-        s.iter().map(|x| x.9.map(|m| m[k])).collect::<Vec<Option<f64>>>(),
+        s.iter().map(|x| x.9.as_ref().map(&value)).collect::<Vec<Option<f64>>>(),
     ))
 }
 

@@ -442,26 +442,23 @@ impl Decoder {
         let mut offset: Vec<Option<i32>> = vec![None; g.sizes.len()];
         let set = &self.rig.fringes[s];
         if let Some(search) = &self.search[s] {
-            // The best-scoring candidate whose group phase agrees with the marker's; then,
-            // with a hint, the nearest such candidate on the vertical arms alone.
-            let found = search.find(m, &self.cfg.marker);
-            let near = || match hint {
-                Some(h) => search.find_near(m, &self.cfg.marker, h),
-                None => Vec::new(),
+            // The first candidate whose group phase agrees with the marker's: `(label,
+            // order, hit)`.
+            let accept = |hits: Vec<MarkerHit>| {
+                hits.into_iter().find_map(|mut hit| {
+                    let (label, k, residual) = search.group_order(&hit, m, &g, &self.cfg.marker)?;
+                    hit.phase_residual = residual;
+                    (residual.abs() <= self.cfg.marker.max_phase_residual).then_some((label, k, hit))
+                })
             };
-            for mut hit in found.into_iter().chain(std::iter::once_with(near).flatten()) {
-                if stats.marker.is_some() {
-                    break;
-                }
-                let Some((label, k, residual)) = search.group_order(&hit, m, &g, &self.cfg.marker) else {
-                    continue;
-                };
-                hit.phase_residual = residual;
-                if residual.abs() <= self.cfg.marker.max_phase_residual {
-                    offset[label as usize] = Some(k);
-                    stats.groups_marker = 1;
-                    stats.marker = Some(hit);
-                }
+            // Best score first along the epipolar line; then, with a hint, nearest first
+            // on the vertical arms alone.
+            let accepted = accept(search.find(m, &self.cfg.marker))
+                .or_else(|| hint.and_then(|h| accept(search.find_near(m, &self.cfg.marker, h))));
+            if let Some((label, k, hit)) = accepted {
+                offset[label as usize] = Some(k);
+                stats.groups_marker = 1;
+                stats.marker = Some(hit);
             }
         }
         let use_prior = set.marker.is_none() || self.cfg.unresolved == Unresolved::Prior;
