@@ -25,7 +25,7 @@ impl Op for FringeDecode {
          120 Hz). Colour from the texture image when `textures` is connected. No NaN or infinite coordinate leaves."
     }
     fn version(&self) -> u32 {
-        7
+        8
     }
     fn params(&self) -> Vec<ParamDecl> {
         let d = DecodeConfig::default();

@@ -18,9 +18,37 @@
 //! `s+m` shows pattern `(s+m) mod P`. Block mode uses `s = f P`, sliding mode `s = f`
 //! (the paper's 120 Hz mode); [`Decoder::decode`] takes `s` and undoes the rotation.
 
+/// Defines `fn $name(args) -> ret` that runs `$imp(args)` (an `#[inline(always)]`
+/// function, so that its loops are compiled into the caller) from an AVX2 build when the
+/// CPU has it, picked at run time, else from the baseline build. Only the vector width
+/// differs: the same IEEE operations in the same order, so the same bits (see
+/// ARCHITECTURE.md).
+macro_rules! simd_dispatch {
+    ($(#[$m:meta])* $vis:vis fn $name:ident $(<$($g:ident : $b:path),*>)? ($($arg:ident : $ty:ty),* $(,)?) $(-> $ret:ty)? => $imp:path) => {
+        $(#[$m])*
+        #[allow(clippy::too_many_arguments)]
+        $vis fn $name $(<$($g: $b),*>)? ($($arg: $ty),*) $(-> $ret)? {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn avx2 $(<$($g: $b),*>)? ($($arg: $ty),*) $(-> $ret)? {
+                    $imp($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU has AVX2 (checked just above).
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $imp($($arg),*)
+        }
+    };
+}
+
 pub mod absolute;
 pub mod error;
 pub mod phase;
+mod rows;
 pub mod spatial;
 pub mod synthetic;
 pub mod temporal;
@@ -34,7 +62,7 @@ use std::f64::consts::TAU;
 
 pub use absolute::{MarkerHit, MarkerParams, MarkerSearch};
 pub use error::DecodeError;
-pub use phase::{MaskParams, PhaseMap, Sample};
+pub use phase::{MaskParams, PhaseKernel, PhaseMap, Sample};
 pub use spatial::{Groups, SpatialParams, NO_GROUP};
 pub use temporal::TemporalParams;
 pub use triangulate::{triangulate, Triangulator};
@@ -127,6 +155,25 @@ impl Points {
     pub fn is_empty(&self) -> bool {
         self.u.is_empty()
     }
+    fn with_capacity(n: usize) -> Points {
+        Points {
+            u: Vec::with_capacity(n),
+            v: Vec::with_capacity(n),
+            x: Vec::with_capacity(n),
+            y: Vec::with_capacity(n),
+            z: Vec::with_capacity(n),
+            quality: Vec::with_capacity(n),
+        }
+    }
+    /// Concatenates blocks of points in order, into buffers of the exact total size.
+    fn join(blocks: Vec<Points>) -> Points {
+        let total: usize = blocks.iter().map(Points::len).sum();
+        let mut out = Points::with_capacity(total);
+        for mut r in blocks {
+            out.append(&mut r);
+        }
+        out
+    }
     fn append(&mut self, o: &mut Points) {
         self.u.append(&mut o.u);
         self.v.append(&mut o.v);
@@ -192,6 +239,8 @@ pub struct Decoder {
     /// Set indices by decreasing period.
     by_period: Vec<usize>,
     spatial_set: usize,
+    /// The N-step kernel of each set.
+    kernels: Vec<PhaseKernel>,
 }
 
 impl Decoder {
@@ -260,7 +309,9 @@ impl Decoder {
                 *pool.last().unwrap_or(&0)
             }
         };
-        let d = Decoder { rig: rig.clone(), cfg: cfg.clone(), tri, set_start, search, by_period, spatial_set };
+        let full_scale = rig.full_scale() as f32;
+        let kernels = rig.fringes.iter().map(|s| PhaseKernel::new(s.steps as usize, full_scale, &cfg.mask)).collect();
+        let d = Decoder { rig: rig.clone(), cfg: cfg.clone(), tri, set_start, search, by_period, spatial_set, kernels };
         // A path that can never give absolute phase is a configuration error.
         let needs_reference = match cfg.unwrap {
             UnwrapMethod::Spatial => Some(d.spatial_set),
@@ -371,6 +422,10 @@ impl Decoder {
                 stats.valid_pixels = m.mask.iter().filter(|&&b| b).count();
                 let (order, valid) = self.spatial_absolute(&m, s, hint, &mut stats)?;
                 (m, order, valid)
+            }
+            UnwrapMethod::Temporal if self.covers_projector(self.by_period[0]) => {
+                let points = rows::decode_temporal(self, images, first_image, &mut stats);
+                return Ok(Decoded { points, stats });
             }
             UnwrapMethod::Temporal => {
                 let maps: Vec<PhaseMap> =
@@ -518,9 +573,7 @@ impl Decoder {
         stats: &mut DecodeStats,
     ) -> Points {
         let w = m.width;
-        let pw = self.rig.projector.width as f64;
-        let [z0, z1] = self.cfg.depth_range;
-        let scale = period / TAU;
+        let lim = self.limits(period);
         // Blocks of rows in parallel (few allocations: each block's buffers are sized
         // to its valid pixels up front), joined in raster order into buffers of the exact
         // total size.
@@ -530,58 +583,42 @@ impl Decoder {
             .map(|b| {
                 let (j0, j1) = (b * ROWS, ((b + 1) * ROWS).min(m.height));
                 let cap = valid[j0 * w..j1 * w].iter().filter(|&&v| v).count();
-                let mut pts = Points {
-                    u: Vec::with_capacity(cap),
-                    v: Vec::with_capacity(cap),
-                    x: Vec::with_capacity(cap),
-                    y: Vec::with_capacity(cap),
-                    z: Vec::with_capacity(cap),
-                    quality: Vec::with_capacity(cap),
-                };
+                let mut out = rows::BlockPoints::new(cap);
+                let (mut xyz, mut keep) = (vec![0f32; 3 * w], vec![false; w]);
                 let mut rejected = 0usize;
                 for j in j0..j1 {
-                    for i in 0..w {
-                        let p = j * w + i;
-                        if !valid[p] {
-                            continue;
-                        }
-                        let col = (m.phase[p] as f64 + TAU * order[p] as f64) * scale;
-                        let ok = if (-0.5..=pw - 0.5).contains(&col) { self.tri.point(p, col) } else { None };
-                        match ok {
-                            Some(x) if x[2] >= z0 && x[2] <= z1 => {
-                                let xf = [x[0] as f32, x[1] as f32, x[2] as f32];
-                                if xf.iter().all(|c| c.is_finite()) && m.modulation[p].is_finite() {
-                                    pts.u.push(i as u16);
-                                    pts.v.push(j as u16);
-                                    pts.x.push(xf[0]);
-                                    pts.y.push(xf[1]);
-                                    pts.z.push(xf[2]);
-                                    pts.quality.push(m.modulation[p]);
-                                } else {
-                                    rejected += 1;
-                                }
-                            }
-                            _ => rejected += 1,
-                        }
-                    }
+                    let r = j * w..(j + 1) * w;
+                    let kept = rows::triangulate_row(
+                        &lim,
+                        &self.tri,
+                        j * w,
+                        &m.phase[r.clone()],
+                        &order[r.clone()],
+                        &m.modulation[r.clone()],
+                        &valid[r.clone()],
+                        &mut xyz,
+                        &mut keep,
+                    );
+                    rejected += valid[r].iter().filter(|&&v| v).count() - kept;
+                    out.push_row(j, &xyz, &m.modulation[j * w..(j + 1) * w], &keep);
                 }
+                let pts = out.finish();
                 (pts, rejected)
             })
             .collect();
-        let total: usize = blocks.iter().map(|(p, _)| p.len()).sum();
-        let mut out = Points {
-            u: Vec::with_capacity(total),
-            v: Vec::with_capacity(total),
-            x: Vec::with_capacity(total),
-            y: Vec::with_capacity(total),
-            z: Vec::with_capacity(total),
-            quality: Vec::with_capacity(total),
-        };
-        for (mut r, rej) in blocks {
-            out.append(&mut r);
-            stats.pixels_rejected += rej;
+        let mut parts = Vec::with_capacity(blocks.len());
+        for (pts, rejected) in blocks {
+            parts.push(pts);
+            stats.pixels_rejected += rejected;
         }
-        out
+        Points::join(parts)
+    }
+
+    /// What [`triangulate_all`](Self::triangulate_all) accepts for a set of period
+    /// `period`.
+    fn limits(&self, period: f64) -> rows::Limits {
+        let [z0, z1] = self.cfg.depth_range;
+        rows::Limits { columns: self.rig.projector.width as f64, z0, z1, scale: period / TAU }
     }
 }
 

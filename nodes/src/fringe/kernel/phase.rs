@@ -136,86 +136,173 @@ pub fn wrapped_phase<T: Sample>(
     if npix == 0 {
         return Ok(PhaseMap { width, height, phase, offset, modulation, mask });
     }
-    // Step weights, computed in f64 and rounded once.
-    let cs: Vec<(f32, f32)> = (0..n)
-        .map(|k| {
-            let d = 2.0 * std::f64::consts::PI * k as f64 / n as f64;
-            (d.cos() as f32, d.sin() as f32)
-        })
-        .collect();
-    let inv = 1.0 / full_scale;
-    let sat = params.saturation * full_scale;
-    let two_over_n = 2.0 / n as f32;
-    let inv_n = 1.0 / n as f32;
+    let k = PhaseKernel::new(n, full_scale, params);
     let rows = phase
         .par_chunks_mut(width)
         .zip(offset.par_chunks_mut(width))
         .zip(modulation.par_chunks_mut(width))
         .zip(mask.par_chunks_mut(width))
         .enumerate();
-    rows.for_each(|(row, (((ph, of), md), mk))| {
-        let base = row * width;
-        for i in 0..width {
-            let p = base + i;
-            let (mut s, mut c, mut sum) = (0f32, 0f32, 0f32);
-            let mut max = f32::MIN;
-            let mut finite = true;
-            for (im, &(ck, sk)) in images.iter().zip(&cs) {
-                let x = im[p].to_f32();
-                finite &= x.is_finite();
-                max = max.max(x);
-                sum += x;
-                c += x * ck;
-                s += x * sk;
-            }
-            if !finite {
-                continue;
-            }
-            let a = sum * inv_n * inv;
-            let b = two_over_n * (s * s + c * c).sqrt() * inv;
-            of[i] = a;
-            md[i] = b;
-            let valid = max < sat && a >= params.min_offset && b >= params.min_modulation && b >= params.min_gamma * a;
-            if valid {
-                ph[i] = atan2(-s as f64, c as f64) as f32;
-                mk[i] = true;
-            }
-        }
-    });
+    rows.for_each(|(row, (((ph, of), md), mk))| k.span(images, row * width, ph, of, md, mk));
     Ok(PhaseMap { width, height, phase, offset, modulation, mask })
 }
 
-/// Four-quadrant arctangent in (-pi, pi], accurate to about 1e-9 rad: the argument is
-/// reduced to |t| <= tan(pi/8) and the Taylor series is summed to t^19 (the next term is
-/// below 5e-10). About ten times faster than the C library's `atan2f` here, which
-/// matters at a quarter of a million pixels per set.
-#[inline]
-pub fn atan2(y: f64, x: f64) -> f64 {
-    use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
-    const TAN_PI_8: f64 = 0.414_213_562_373_095_03;
-    let (ax, ay) = (x.abs(), y.abs());
-    let (num, den, swap) = if ay > ax { (ax, ay, true) } else { (ay, ax, false) };
-    if den.is_nan() || den <= 0.0 {
-        return 0.0;
+/// The per-pixel arithmetic of [`wrapped_phase`] for one set, on any run of pixels:
+/// step weights and thresholds prepared once, then [`span`](Self::span) per row (or
+/// per block of rows, as the fused temporal decoder calls it). Pixels are processed in
+/// chunks of [`CHUNK`]: the steps are accumulated image by image into small arrays and
+/// the phase, offset, modulation and mask of the chunk are then computed without
+/// branches, so that both loops vectorise (AVX2 when the CPU has it, chosen at run time;
+/// the same IEEE operations in the same order either way, so the output is
+/// bit-identical on every x86-64 CPU).
+#[derive(Clone, Debug)]
+pub struct PhaseKernel {
+    /// `(cos, sin)` of step k's shift `2 pi k / N`, computed in f64 and rounded once.
+    cs: Vec<(f32, f32)>,
+    inv: f32,
+    sat: f32,
+    two_over_n: f32,
+    inv_n: f32,
+    min_offset: f32,
+    min_modulation: f32,
+    min_gamma: f32,
+}
+
+simd_dispatch! {
+    fn span_dispatch<T: Sample>(
+        k: &PhaseKernel,
+        images: &[&[T]],
+        start: usize,
+        ph: &mut [f32],
+        of: &mut [f32],
+        md: &mut [f32],
+        mk: &mut [bool],
+    ) => PhaseKernel::span_any
+}
+
+/// Pixels per chunk of [`PhaseKernel::span`].
+pub const CHUNK: usize = 64;
+
+impl PhaseKernel {
+    /// For an `n`-step set with samples of full scale `full_scale`; `params` must have
+    /// been validated.
+    pub fn new(n: usize, full_scale: f32, params: &MaskParams) -> PhaseKernel {
+        let cs = (0..n)
+            .map(|k| {
+                let d = 2.0 * std::f64::consts::PI * k as f64 / n as f64;
+                (d.cos() as f32, d.sin() as f32)
+            })
+            .collect();
+        PhaseKernel {
+            cs,
+            inv: 1.0 / full_scale,
+            sat: params.saturation * full_scale,
+            two_over_n: 2.0 / n as f32,
+            inv_n: 1.0 / n as f32,
+            min_offset: params.min_offset,
+            min_modulation: params.min_modulation,
+            min_gamma: params.min_gamma,
+        }
     }
-    let t = num / den;
-    let (base, u) = if t > TAN_PI_8 { (FRAC_PI_4, (t - 1.0) / (t + 1.0)) } else { (0.0, t) };
+
+    /// Pixels `start .. start + ph.len()` of the `N` step images: wrapped phase `ph`
+    /// (0 where masked), offset `of` and modulation `md` (0 where a sample is not
+    /// finite), mask `mk`. All four slices have the same length.
+    pub fn span<T: Sample>(
+        &self,
+        images: &[&[T]],
+        start: usize,
+        ph: &mut [f32],
+        of: &mut [f32],
+        md: &mut [f32],
+        mk: &mut [bool],
+    ) {
+        span_dispatch(self, images, start, ph, of, md, mk)
+    }
+
+    #[inline(always)]
+    fn span_any<T: Sample>(
+        &self,
+        images: &[&[T]],
+        start: usize,
+        ph: &mut [f32],
+        of: &mut [f32],
+        md: &mut [f32],
+        mk: &mut [bool],
+    ) {
+        let len = ph.len();
+        assert!(of.len() == len && md.len() == len && mk.len() == len, "span buffers differ in length");
+        let mut i0 = 0;
+        while i0 < len {
+            let n = CHUNK.min(len - i0);
+            let (mut s, mut c, mut sum) = ([0f32; CHUNK], [0f32; CHUNK], [0f32; CHUNK]);
+            let mut max = [f32::MIN; CHUNK];
+            let mut finite = [true; CHUNK];
+            for (im, &(ck, sk)) in images.iter().zip(&self.cs) {
+                let src = &im[start + i0..start + i0 + n];
+                for i in 0..n {
+                    let x = src[i].to_f32();
+                    finite[i] &= x.is_finite();
+                    max[i] = max[i].max(x);
+                    sum[i] += x;
+                    c[i] += x * ck;
+                    s[i] += x * sk;
+                }
+            }
+            let (ph, of, md, mk) = (&mut ph[i0..i0 + n], &mut of[i0..i0 + n], &mut md[i0..i0 + n], &mut mk[i0..i0 + n]);
+            for i in 0..n {
+                let a = sum[i] * self.inv_n * self.inv;
+                let b = self.two_over_n * (s[i] * s[i] + c[i] * c[i]).sqrt() * self.inv;
+                let valid = finite[i]
+                    && max[i] < self.sat
+                    && a >= self.min_offset
+                    && b >= self.min_modulation
+                    && b >= self.min_gamma * a;
+                of[i] = if finite[i] { a } else { 0.0 };
+                md[i] = if finite[i] { b } else { 0.0 };
+                let phi = atan2(-s[i], c[i]);
+                ph[i] = if valid { phi } else { 0.0 };
+                mk[i] = valid;
+            }
+            i0 += n;
+        }
+    }
+}
+
+/// Four-quadrant arctangent in (-pi, pi], in `f32`, accurate to about 3e-7 rad (a few
+/// ulps of pi): with `m = min(|x|, |y|)` and `M = max(|x|, |y|)`, the argument is
+/// reduced to `u = m / M` when `m <= tan(pi/8) M`, else to `u = (m - M) / (m + M)`
+/// (`atan(m/M) = pi/4 + atan(u)`), so that `|u| <= tan(pi/8)` with one division either
+/// way; the Taylor series of `atan(u)` is then summed to `u^15` (the next term is below
+/// 2e-8). Branch-free (selects only), so that loops over pixels vectorise 8 wide with
+/// AVX2; `atan2(0, 0)` and NaN inputs give 0. The phase noise of a camera pixel is of
+/// the order of 1e-3 rad, and one ulp of `f32` at pi is 2.4e-7 rad.
+#[inline(always)]
+pub fn atan2(y: f32, x: f32) -> f32 {
+    use std::f32::consts::{FRAC_PI_2, FRAC_PI_4, PI};
+    const TAN_PI_8: f32 = 0.414_213_57;
+    let (ax, ay) = (x.abs(), y.abs());
+    let swap = ay > ax;
+    let (mn, mx) = if swap { (ax, ay) } else { (ay, ax) };
+    let big = mn > TAN_PI_8 * mx;
+    let num = if big { mn - mx } else { mn };
+    let den = if big { mn + mx } else { mx };
+    let u = num / den;
+    let base = if big { FRAC_PI_4 } else { 0.0 };
     let u2 = u * u;
-    // Horner form of u (1 - u^2/3 + u^4/5 - ... - u^18/19).
-    let mut p = -1.0 / 19.0;
-    for k in (0..9).rev() {
-        let c = 1.0 / (2 * k + 1) as f64;
+    // Horner form of u (1 - u^2/3 + u^4/5 - ... - u^14/15).
+    let mut p = -1.0 / 15.0;
+    for k in (0..7).rev() {
+        let c = 1.0 / (2 * k + 1) as f32;
         p = p * u2 + if k % 2 == 0 { c } else { -c };
     }
-    let mut r = base + u * p;
-    if swap {
-        r = FRAC_PI_2 - r;
-    }
-    if x < 0.0 {
-        r = PI - r;
-    }
-    if y < 0.0 {
-        -r
+    let r = base + u * p;
+    let r = if swap { FRAC_PI_2 - r } else { r };
+    let r = if x < 0.0 { PI - r } else { r };
+    let r = if y < 0.0 { -r } else { r };
+    // Both zero (`u` is 0/0) or a NaN argument.
+    if r.is_nan() || mx <= 0.0 {
+        0.0
     } else {
         r
     }
@@ -280,17 +367,75 @@ mod tests {
     #[test]
     fn fast_atan2_matches_std() {
         let mut worst: f64 = 0.0;
-        for i in 0..20_000 {
-            let a = -PI + 2.0 * PI * i as f64 / 19_999.0;
-            for r in [1e-3, 1.0, 4095.0] {
-                let (y, x) = (r * a.sin(), r * a.cos());
-                worst = worst.max((atan2(y, x) - y.atan2(x)).abs());
+        for i in 0..200_000 {
+            let a = -PI + 2.0 * PI * i as f64 / 199_999.0;
+            for r in [1e-3, 1.0, 4095.0, 3.0e5] {
+                let (y, x) = ((r * a.sin()) as f32, (r * a.cos()) as f32);
+                // Against the f64 arctangent of the same f32 arguments.
+                let e = (atan2(y, x) as f64 - (y as f64).atan2(x as f64)).abs();
+                worst = worst.max(e.min(2.0 * PI - e));
             }
         }
-        assert!(worst < 2e-9, "worst {worst}");
+        assert!(worst < 5e-7, "worst {worst}");
+        // The axes, the diagonals and zero, exactly where f32 can be exact.
         assert_eq!(atan2(0.0, 0.0), 0.0);
-        assert!((atan2(0.0, -1.0) - PI).abs() < 1e-15);
-        assert!((atan2(1.0, 0.0) - PI / 2.0).abs() < 1e-15);
+        assert_eq!(atan2(f32::NAN, 1.0), 0.0);
+        assert_eq!(atan2(0.0, 1.0), 0.0);
+        assert_eq!(atan2(0.0, -1.0), std::f32::consts::PI);
+        assert_eq!(atan2(1.0, 0.0), std::f32::consts::FRAC_PI_2);
+        assert_eq!(atan2(-1.0, 0.0), -std::f32::consts::FRAC_PI_2);
+        assert!((atan2(1.0, 1.0) - std::f32::consts::FRAC_PI_4).abs() <= 1e-7);
+        assert!((atan2(-1.0, -1.0) + 3.0 * std::f32::consts::FRAC_PI_4).abs() <= 3e-7);
+    }
+
+    /// The kernel picks its AVX2 build at run time: both builds give the same bits, on
+    /// integer and on float samples (NaN and infinity included), for any span length
+    /// (a partial last chunk) and start.
+    #[test]
+    fn the_avx2_and_portable_kernels_agree_bit_for_bit() {
+        let (w, h) = (203, 3);
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 33) as u32
+        };
+        let ims: Vec<Vec<u16>> = (0..4).map(|_| (0..w * h).map(|_| (next() % 4096) as u16).collect()).collect();
+        let mut fl: Vec<Vec<f32>> = ims.iter().map(|v| v.iter().map(|&x| x as f32).collect()).collect();
+        fl[1][5] = f32::NAN;
+        fl[2][77] = f32::INFINITY;
+        let k = PhaseKernel::new(4, 4095.0, &MaskParams::default());
+        let run = |portable: bool, f: &dyn Fn(&mut [f32], &mut [f32], &mut [f32], &mut [bool], bool)| {
+            let (mut ph, mut of, mut md, mut mk) =
+                (vec![1f32; 150], vec![1f32; 150], vec![1f32; 150], vec![false; 150]);
+            f(&mut ph, &mut of, &mut md, &mut mk, portable);
+            (ph.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), of, md, mk)
+        };
+        let u = |ph: &mut [f32], of: &mut [f32], md: &mut [f32], mk: &mut [bool], portable: bool| {
+            let r: Vec<&[u16]> = ims.iter().map(|v| v.as_slice()).collect();
+            if portable {
+                k.span_any(&r, 40, ph, of, md, mk)
+            } else {
+                k.span(&r, 40, ph, of, md, mk)
+            }
+        };
+        let f = |ph: &mut [f32], of: &mut [f32], md: &mut [f32], mk: &mut [bool], portable: bool| {
+            let r: Vec<&[f32]> = fl.iter().map(|v| v.as_slice()).collect();
+            if portable {
+                k.span_any(&r, 0, ph, of, md, mk)
+            } else {
+                k.span(&r, 0, ph, of, md, mk)
+            }
+        };
+        let (a, b) = (run(true, &u), run(false, &u));
+        assert!(a.3.iter().filter(|&&m| m).count() > 50, "most random pixels pass the mask");
+        assert_eq!(a.0, b.0);
+        assert_eq!(a.3, b.3);
+        assert!(a.1.iter().zip(&b.1).chain(a.2.iter().zip(&b.2)).all(|(x, y)| x.to_bits() == y.to_bits()));
+        let (a, b) = (run(true, &f), run(false, &f));
+        assert!(!a.3[5] && !a.3[77] && a.1[5] == 0.0 && a.2[77] == 0.0);
+        assert_eq!(a.0, b.0);
+        assert_eq!(a.3, b.3);
+        assert!(a.1.iter().zip(&b.1).chain(a.2.iter().zip(&b.2)).all(|(x, y)| x.to_bits() == y.to_bits()));
     }
 
     #[test]

@@ -60,32 +60,95 @@ impl Default for SpatialParams {
 
 /// The pixels that take part: valid in `mask`, finite, and without a wrapped phase
 /// step above `limit` to a valid 4-neighbour (see [`SpatialParams::max_phase_step`]).
-/// Rows in parallel.
+/// Rows in parallel; each row is a few branch-free passes over slices, which vectorise.
 fn usable(phase: &[f32], mask: &[bool], w: usize, h: usize, limit: f32) -> Vec<bool> {
-    let ok = |q: usize| mask[q] && phase[q].is_finite();
     let check = limit < std::f32::consts::PI;
     let mut out = vec![false; w * h];
     out.par_chunks_mut(w).enumerate().for_each(|(j, row)| {
-        for (i, o) in row.iter_mut().enumerate() {
-            let p = j * w + i;
-            if !ok(p) {
-                continue;
-            }
-            if check {
-                let c = phase[p];
-                let big = |q: usize| ok(q) && wrap(phase[q] - c).abs() > limit;
-                if (i > 0 && big(p - 1))
-                    || (i + 1 < w && big(p + 1))
-                    || (j > 0 && big(p - w))
-                    || (j + 1 < h && big(p + w))
-                {
-                    continue;
-                }
-            }
-            *o = true;
-        }
+        let at = |j: usize| (&phase[j * w..(j + 1) * w], &mask[j * w..(j + 1) * w]);
+        let up = (j > 0).then(|| at(j - 1));
+        let down = (j + 1 < h).then(|| at(j + 1));
+        usable_row_simd(at(j), up, down, limit, check, row)
     });
     out
+}
+
+/// `|wrap(d)|` for `d` in [-2 pi, 2 pi], without branches; the same bits as
+/// `wrap(d).abs()`.
+#[inline(always)]
+fn wrapped_abs(d: f32) -> f32 {
+    let a = d.abs();
+    if a > std::f32::consts::PI {
+        std::f32::consts::TAU - a
+    } else {
+        a
+    }
+}
+
+/// One row of [`usable`]: `(phase, mask)` of the row and of the rows above and below.
+/// A step is symmetric (`|wrap(a - b)| = |wrap(b - a)|` bit for bit), so each
+/// horizontal pair is tested once.
+#[inline(always)]
+fn usable_row(
+    (ph, mk): (&[f32], &[bool]),
+    up: Option<(&[f32], &[bool])>,
+    down: Option<(&[f32], &[bool])>,
+    limit: f32,
+    check: bool,
+    out: &mut [bool],
+) {
+    let w = out.len();
+    let (ph, mk) = (&ph[..w], &mk[..w]);
+    for i in 0..w {
+        out[i] = mk[i] & ph[i].is_finite();
+    }
+    if !check || w == 0 {
+        return;
+    }
+    // Steps to the row above and below.
+    let mut bad = vec![false; w];
+    for (qp, qm) in [up, down].into_iter().flatten() {
+        let (qp, qm) = (&qp[..w], &qm[..w]);
+        for i in 0..w {
+            bad[i] |= qm[i] & qp[i].is_finite() & (wrapped_abs(qp[i] - ph[i]) > limit);
+        }
+    }
+    // Steps between horizontal neighbours, marking both pixels.
+    for i in 0..w - 1 {
+        let big = out[i] & out[i + 1] & (wrapped_abs(ph[i + 1] - ph[i]) > limit);
+        bad[i] |= big;
+        bad[i + 1] |= big;
+    }
+    for i in 0..w {
+        out[i] &= !bad[i];
+    }
+}
+
+simd_dispatch! {
+    /// [`usable_row`] in the AVX2 build when the CPU has it.
+    fn usable_row_simd(
+        row: (&[f32], &[bool]),
+        up: Option<(&[f32], &[bool])>,
+        down: Option<(&[f32], &[bool])>,
+        limit: f32,
+        check: bool,
+        out: &mut [bool],
+    ) => usable_row
+}
+
+simd_dispatch! {
+    /// [`reliability_row`] in the AVX2 build when the CPU has it.
+    fn reliability_row_simd(above: (&[f32], &[bool]), at: (&[f32], &[bool]), below: (&[f32], &[bool]), out: &mut [f32]) => reliability_row
+}
+
+simd_dispatch! {
+    /// [`edge_count`] in the AVX2 build when the CPU has it.
+    fn edge_count_simd(m: &[bool], below: Option<&[bool]>) -> usize => edge_count
+}
+
+simd_dispatch! {
+    /// [`EdgeRow::fill`] in the AVX2 build when the CPU has it.
+    fn fill_simd(buf: &mut EdgeRow, base: usize, row: RowData, below: Option<(&[bool], &[f32], &[f32])>, packed: bool) -> usize => EdgeRow::fill
 }
 
 /// Output of the spatial unwrapper.
@@ -122,61 +185,146 @@ impl Groups {
     }
 }
 
-#[inline]
+/// `d` in [-2 pi, 2 pi] wrapped to [-pi, pi]; written as selects, so that loops over
+/// pixels vectorise.
+#[inline(always)]
 fn wrap(d: f32) -> f32 {
     use std::f32::consts::{PI, TAU};
+    let lo = if d < -PI { d + TAU } else { d };
     if d > PI {
         d - TAU
-    } else if d < -PI {
-        d + TAU
     } else {
-        d
+        lo
     }
 }
 
-/// Number of 2 pi to add to `b` so that it is within pi of `a` (both wrapped).
-#[inline]
+/// Number of 2 pi to add to `b` so that it is within pi of `a` (both wrapped). Written
+/// as selects, so that loops over pixels vectorise.
+#[inline(always)]
 fn jump(a: f32, b: f32) -> i32 {
     let d = a - b;
-    if d > std::f32::consts::PI {
-        1
-    } else if d < -std::f32::consts::PI {
-        -1
-    } else {
-        0
-    }
+    i32::from(d > std::f32::consts::PI) - i32::from(d < -std::f32::consts::PI)
 }
 
-/// Pixel reliabilities (Herráez's D^2), rows in parallel.
+/// Pixel reliabilities (Herráez's D^2), rows in parallel; each row is one branch-free
+/// pass over slices of the three rows, which vectorises.
 fn reliability(phase: &[f32], mask: &[bool], w: usize, h: usize) -> Vec<f32> {
     let mut rel = vec![UNRELIABLE; w * h];
     if w < 3 || h < 3 {
         return rel;
     }
     rel.par_chunks_mut(w).enumerate().skip(1).take(h - 2).for_each(|(j, row)| {
-        for (i, out) in row.iter_mut().enumerate().take(w - 1).skip(1) {
-            let p = j * w + i;
-            let all = mask[p - w - 1]
-                & mask[p - w]
-                & mask[p - w + 1]
-                & mask[p - 1]
-                & mask[p]
-                & mask[p + 1]
-                & mask[p + w - 1]
-                & mask[p + w]
-                & mask[p + w + 1];
-            if !all {
-                continue;
-            }
-            let c = phase[p];
-            let hd = wrap(phase[p - 1] - c) - wrap(c - phase[p + 1]);
-            let vd = wrap(phase[p - w] - c) - wrap(c - phase[p + w]);
-            let d1 = wrap(phase[p - w - 1] - c) - wrap(c - phase[p + w + 1]);
-            let d2 = wrap(phase[p - w + 1] - c) - wrap(c - phase[p + w - 1]);
-            *out = hd * hd + vd * vd + d1 * d1 + d2 * d2;
-        }
+        let at = |j: usize| (&phase[j * w..(j + 1) * w], &mask[j * w..(j + 1) * w]);
+        reliability_row_simd(at(j - 1), at(j), at(j + 1), &mut row[1..w - 1])
     });
     rel
+}
+
+/// Interior pixels `1 .. w-1` of a row of [`reliability`] (`out`), from `(phase, mask)`
+/// of the rows above, at and below.
+#[inline(always)]
+fn reliability_row(
+    (pa, ma): (&[f32], &[bool]),
+    (pb, mb): (&[f32], &[bool]),
+    (pc, mc): (&[f32], &[bool]),
+    out: &mut [f32],
+) {
+    let n = out.len();
+    // Column offsets -1, 0, +1 of each row, as slices of the interior's length.
+    let (a0, a1, a2) = (&pa[..n], &pa[1..n + 1], &pa[2..n + 2]);
+    let (b0, b1, b2) = (&pb[..n], &pb[1..n + 1], &pb[2..n + 2]);
+    let (c0, c1, c2) = (&pc[..n], &pc[1..n + 1], &pc[2..n + 2]);
+    let (ma0, ma1, ma2) = (&ma[..n], &ma[1..n + 1], &ma[2..n + 2]);
+    let (mb0, mb1, mb2) = (&mb[..n], &mb[1..n + 1], &mb[2..n + 2]);
+    let (mc0, mc1, mc2) = (&mc[..n], &mc[1..n + 1], &mc[2..n + 2]);
+    for i in 0..n {
+        let all = ma0[i] & ma1[i] & ma2[i] & mb0[i] & mb1[i] & mb2[i] & mc0[i] & mc1[i] & mc2[i];
+        let c = b1[i];
+        let hd = wrap(b0[i] - c) - wrap(c - b2[i]);
+        let vd = wrap(a1[i] - c) - wrap(c - c1[i]);
+        let d1 = wrap(a0[i] - c) - wrap(c - c2[i]);
+        let d2 = wrap(a2[i] - c) - wrap(c - c0[i]);
+        let d = hd * hd + vd * vd + d1 * d1 + d2 * d2;
+        out[i] = if all { d } else { UNRELIABLE };
+    }
+}
+
+/// Edges of a row: to the right (both pixels valid) and downwards (both valid, not on
+/// the last row). Branch-free, so that it vectorises.
+#[inline(always)]
+fn edge_count(m: &[bool], below: Option<&[bool]>) -> usize {
+    let w = m.len();
+    let right = m[..w.saturating_sub(1)].iter().zip(&m[1.min(w)..]).filter(|(&a, &b)| a & b).count();
+    let down = below.map_or(0, |mb| m.iter().zip(&mb[..w]).filter(|(&a, &b)| a & b).count());
+    right + down
+}
+
+/// Mask, wrapped phase and reliability of one row.
+#[derive(Clone, Copy)]
+struct RowData<'a> {
+    mask: &'a [bool],
+    phase: &'a [f32],
+    rel: &'a [f32],
+}
+
+/// Scratch of one row of the edge list.
+struct EdgeRow {
+    /// Sort key of each pixel's edge to the right and downwards.
+    right: Vec<u32>,
+    down: Vec<u32>,
+    /// The row's edges in raster order, `(key << 32) | id`.
+    out: Vec<u64>,
+}
+
+impl EdgeRow {
+    fn new(w: usize) -> EdgeRow {
+        EdgeRow { right: vec![0; w], down: vec![0; w], out: vec![0; 2 * w + 2] }
+    }
+
+    /// The edges of the row starting at pixel `base` into `self.out`, returning their
+    /// number: keys in one branch-free pass per direction, then a compaction whose
+    /// cursor advances by one per present edge (the same list, in the same order, as
+    /// testing each pixel's two edges in turn). `below`: mask, phase and reliability of
+    /// the next row. `packed`: the key's two lowest bits carry the relative order + 1.
+    #[inline(always)]
+    fn fill(&mut self, base: usize, row: RowData, below: Option<(&[bool], &[f32], &[f32])>, packed: bool) -> usize {
+        let w = row.mask.len();
+        let key = |rp: f32, rq: f32, pp: f32, pq: f32| -> u32 {
+            let k = (rp + rq).to_bits();
+            if packed {
+                (k & !3) | (jump(pp, pq) + 1) as u32
+            } else {
+                k
+            }
+        };
+        let (m, ph, rel) = (row.mask, &row.phase[..w], &row.rel[..w]);
+        let right = &mut self.right[..w];
+        for i in 0..w - 1 {
+            right[i] = key(rel[i], rel[i + 1], ph[i], ph[i + 1]);
+        }
+        let down = &mut self.down[..w];
+        if let Some((_, pb, rb)) = below {
+            let (pb, rb) = (&pb[..w], &rb[..w]);
+            for i in 0..w {
+                down[i] = key(rel[i], rb[i], ph[i], pb[i]);
+            }
+        }
+        let out = &mut self.out[..2 * w + 2];
+        let mut k = 0;
+        for i in 0..w {
+            let p = (base + i) as u64;
+            let r = m[i] & (i + 1 < w) && m[(i + 1).min(w - 1)];
+            let d = match below {
+                Some((mb, _, _)) => m[i] & mb[i],
+                None => false,
+            };
+            out[k] = ((right[i] as u64) << 32) | (2 * p);
+            k += usize::from(r);
+            out[k] = ((down[i] as u64) << 32) | (2 * p + 1);
+            k += usize::from(d);
+        }
+        k
+    }
 }
 
 /// Stable LSD radix sort of `(key << 32) | id` words by the top `key_bits` bits of the
@@ -311,21 +459,15 @@ pub fn unwrap_spatial(
     // edge's relative order plus one, so the merge loop need not read the phase.
     let key_bits = params.key_bits.clamp(1, 32);
     let packed = key_bits <= 30;
-    let edge_ok = |p: usize, i: usize, j: usize| -> (bool, bool) {
-        if !mask[p] {
-            return (false, false);
-        }
-        (i + 1 < width && mask[p + 1], j + 1 < height && mask[p + width])
+    // The masks of row j and of the row below (None on the last row).
+    let rows = |j: usize| {
+        (&mask[j * width..(j + 1) * width], (j + 1 < height).then(|| &mask[(j + 1) * width..(j + 2) * width]))
     };
     let counts: Vec<usize> = (0..height)
         .into_par_iter()
         .map(|j| {
-            (0..width)
-                .map(|i| {
-                    let (r, d) = edge_ok(j * width + i, i, j);
-                    r as usize + d as usize
-                })
-                .sum()
+            let (m, below) = rows(j);
+            edge_count_simd(m, below)
         })
         .collect();
     let mut edges = vec![0u64; counts.iter().sum()];
@@ -337,28 +479,20 @@ pub fn unwrap_spatial(
             slices.push((j, head));
             rest = tail;
         }
-        let edge = |p: usize, q: usize, id: usize| -> u64 {
-            let mut key = (rel[p] + rel[q]).to_bits();
-            if packed {
-                key = (key & !3) | (jump(phase[p], phase[q]) + 1) as u32;
-            }
-            ((key as u64) << 32) | id as u64
-        };
-        slices.into_par_iter().for_each(|(j, out)| {
-            let mut k = 0;
-            for i in 0..width {
-                let p = j * width + i;
-                let (r, d) = edge_ok(p, i, j);
-                if r {
-                    out[k] = edge(p, p + 1, 2 * p);
-                    k += 1;
-                }
-                if d {
-                    out[k] = edge(p, p + width, 2 * p + 1);
-                    k += 1;
-                }
-            }
-        });
+        slices.into_par_iter().for_each_init(
+            || EdgeRow::new(width),
+            |buf, (j, out)| {
+                let (m, below) = rows(j);
+                let r = j * width..(j + 1) * width;
+                let (ph_below, rel_below) = match below {
+                    Some(_) => (&phase[r.end..r.end + width], &rel[r.end..r.end + width]),
+                    None => (&phase[r.clone()], &rel[r.clone()]),
+                };
+                let row = RowData { mask: m, phase: &phase[r.clone()], rel: &rel[r.clone()] };
+                let k = fill_simd(buf, j * width, row, below.map(|mb| (mb, ph_below, rel_below)), packed);
+                out.copy_from_slice(&buf.out[..k]);
+            },
+        );
     }
     radix_sort_by_key(&mut edges, key_bits);
 
@@ -539,6 +673,64 @@ mod tests {
         assert_eq!(g.label[0], 0);
         assert_eq!(g.label[11], 1);
         assert_eq!(g.label[27], NO_GROUP);
+    }
+
+    /// The per-row passes run in an AVX2 build when the CPU has it (the `*_simd` dispatchers); called
+    /// directly they run in the baseline build. Both give the same bits, on a noisy
+    /// phase with holes, NaN and steps over the limit, on every row (first and last
+    /// included) and with both key layouts.
+    #[test]
+    fn the_avx2_and_portable_row_passes_agree_bit_for_bit() {
+        let (w, h) = (77, 9);
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (t, mut mask) = surface(w, h);
+        let mut phase: Vec<f32> = t.iter().map(|&x| wrap64(x + 0.6 * (next() - 0.5)) as f32).collect();
+        phase[3 * w + 5] = f32::NAN;
+        for i in (0..w * h).step_by(11) {
+            mask[i] = false;
+        }
+        fn rows<'a>(ph: &'a [f32], mk: &'a [bool], w: usize, j: usize) -> (&'a [f32], &'a [bool]) {
+            (&ph[j * w..(j + 1) * w], &mk[j * w..(j + 1) * w])
+        }
+        let (phase, mask) = (&phase[..], &mask[..]);
+        let at = |ph, mk, j| rows(ph, mk, w, j);
+        for j in 0..h {
+            let up = (j > 0).then(|| at(phase, mask, j - 1));
+            let down = (j + 1 < h).then(|| at(phase, mask, j + 1));
+            let (mut a, mut b) = (vec![false; w], vec![false; w]);
+            usable_row(at(phase, mask, j), up, down, 1.0, true, &mut a);
+            usable_row_simd(at(phase, mask, j), up, down, 1.0, true, &mut b);
+            assert_eq!(a, b, "usable, row {j}");
+            assert!(a.iter().any(|&x| x) && a.iter().any(|&x| !x));
+        }
+        let rel = reliability(phase, mask, w, h);
+        for j in 1..h - 1 {
+            let (mut a, mut b) = (vec![0f32; w - 2], vec![0f32; w - 2]);
+            reliability_row(at(phase, mask, j - 1), at(phase, mask, j), at(phase, mask, j + 1), &mut a);
+            reliability_row_simd(at(phase, mask, j - 1), at(phase, mask, j), at(phase, mask, j + 1), &mut b);
+            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "reliability, row {j}");
+            assert!(a.iter().zip(&rel[j * w + 1..(j + 1) * w - 1]).all(|(x, y)| x.to_bits() == y.to_bits()));
+        }
+        for packed in [true, false] {
+            for j in 0..h {
+                let r = j * w..(j + 1) * w;
+                let row = RowData { mask: &mask[r.clone()], phase: &phase[r.clone()], rel: &rel[r.clone()] };
+                let below =
+                    (j + 1 < h).then(|| (&mask[r.end..r.end + w], &phase[r.end..r.end + w], &rel[r.end..r.end + w]));
+                let (mut a, mut b) = (EdgeRow::new(w), EdgeRow::new(w));
+                let ka = a.fill(j * w, row, below, packed);
+                let kb = fill_simd(&mut b, j * w, row, below, packed);
+                assert_eq!(ka, kb);
+                assert_eq!(ka, edge_count(row.mask, below.map(|x| x.0)), "row {j}");
+                assert_eq!(a.out[..ka], b.out[..kb], "edges, row {j}");
+            }
+        }
     }
 
     #[test]

@@ -38,12 +38,39 @@ impl Default for TemporalParams {
 /// impossible values, which keeps noise at the edges from flipping the order.
 /// Returns `None` when the period does not cover the projector.
 pub fn coarsest_order(phase: &[f32], mask: &[bool], period: f64, columns: f64) -> Option<Vec<i32>> {
+    let cut = coarsest_cut(period, columns)?;
+    Some(phase.iter().zip(mask).map(|(&p, &m)| if m && (p as f64) < cut { 1 } else { 0 }).collect())
+}
+
+/// The wrapped phase below which [`coarsest_order`] gives order 1 (else 0), or `None`
+/// when the period does not cover the projector.
+pub fn coarsest_cut(period: f64, columns: f64) -> Option<f64> {
     if !(period.is_finite() && period > 0.0) || period < columns - 1.0 {
         return None;
     }
     let span = TAU * (columns - 1.0).max(0.0) / period;
-    let cut = -(TAU - span) / 2.0;
-    Some(phase.iter().zip(mask).map(|(&p, &m)| if m && (p as f64) < cut { 1 } else { 0 }).collect())
+    Some(-(TAU - span) / 2.0)
+}
+
+/// One pixel of [`refine_order`]: the finer order from the coarse absolute phase
+/// (`coarse_phase + 2 pi coarse_order`) scaled by `ratio` (coarse period over fine
+/// period), or `None` when the prediction misses it by more than `tolerance`.
+#[inline(always)]
+pub fn refine_pixel(coarse_phase: f32, coarse_order: i32, ratio: f64, fine_phase: f32, tolerance: f64) -> Option<i32> {
+    let (k, ok) = refine_flag(coarse_phase, coarse_order, ratio, fine_phase, tolerance);
+    ok.then_some(k)
+}
+
+/// [`refine_pixel`] without branches (for loops that vectorise): the order and whether
+/// it is accepted (the order is meaningless when not).
+#[inline(always)]
+pub fn refine_flag(coarse_phase: f32, coarse_order: i32, ratio: f64, fine_phase: f32, tolerance: f64) -> (i32, bool) {
+    let abs_c = coarse_phase as f64 + TAU * coarse_order as f64;
+    let pred = abs_c * ratio;
+    let phi = fine_phase as f64;
+    let k = ((pred - phi) / TAU).round();
+    let ok = k.is_finite() & (k.abs() <= 1e8) & ((phi + TAU * k - pred).abs() <= tolerance);
+    (k as i32, ok)
 }
 
 /// One step of the hierarchy: from the absolute phase of a coarse set (`coarse_phase`
@@ -80,15 +107,10 @@ pub fn refine_order(
                 continue;
             }
             let p = base + i;
-            let abs_c = coarse_phase[p] as f64 + TAU * coarse_order[p] as f64;
-            let pred = abs_c * ratio;
-            let phi = fine_phase[p] as f64;
-            let k = ((pred - phi) / TAU).round();
-            if !k.is_finite() || k.abs() > 1e8 || (phi + TAU * k - pred).abs() > params.tolerance {
-                *m = false;
-                continue;
+            match refine_pixel(coarse_phase[p], coarse_order[p], ratio, fine_phase[p], params.tolerance) {
+                Some(k) => *o = k,
+                None => *m = false,
             }
-            *o = k as i32;
         }
     });
     Ok(order)

@@ -425,3 +425,90 @@ fn a_cross_whose_horizontal_arms_lie_in_shadow_is_found_from_a_hint_and_only_the
     assert!(wrong.stats.marker.is_none(), "{:?}", wrong.stats.marker);
     assert!(wrong.points.is_empty(), "{} points without an order", wrong.points.len());
 }
+
+/// The temporal path decodes row by row when the coarsest set covers the projector
+/// (`rows::decode_temporal`). Its points and counts must be those of the definition
+/// through whole-frame maps: the N-step phase of every set, their masks combined, the
+/// coarsest order, the hierarchy set by set, then triangulation in raster order. Three
+/// sets (two refinement steps), noise, and a sliding window that starts mid-block (the
+/// pattern rotation).
+#[test]
+fn the_row_by_row_temporal_decode_equals_the_whole_frame_definition() {
+    use std::f64::consts::TAU;
+    let mut rig = Rig::default_synthetic();
+    rig.fringes = vec![
+        FringeSet { period: 24.0, steps: 3, marker: None },
+        FringeSet { period: 1100.0, steps: 4, marker: None },
+        FringeSet { period: 120.0, steps: 3, marker: None },
+    ];
+    let scene = Scene::new(sphere()).noisy();
+    let t = truth(&rig, &scene);
+    let p = rig.patterns_per_block();
+    // Images 2 .. 2 + P of a capture: a sliding window whose first image shows pattern 2.
+    let mut capture = render(&rig, &scene, &t, 0, 2 * p);
+    let first = 2;
+    // Swap two steps of the 120-px set (patterns 7 and 8, at window positions 5 and 6)
+    // over a rectangle: its phase there disagrees with the coarse prediction, so the
+    // hierarchy has pixels to reject.
+    for j in 200..260 {
+        for i in 200..300 {
+            let q = j * 512 + i;
+            let (a, b) = (capture[first + 5][q], capture[first + 6][q]);
+            capture[first + 5][q] = b;
+            capture[first + 6][q] = a;
+        }
+    }
+    let window = refs(&capture[first..first + p]);
+    let cfg = DecodeConfig { unwrap: UnwrapMethod::Temporal, depth_range: [700.0, 1100.0], ..DecodeConfig::default() };
+    let dec = Decoder::new(&rig, &cfg).unwrap();
+    let out = dec.decode(&window, first).unwrap();
+
+    // The definition. Sets by decreasing period: 1 (1100), 2 (120), 0 (24).
+    let order_of_sets = [1usize, 2, 0];
+    let maps: Vec<PhaseMap> = order_of_sets.iter().map(|&s| dec.set_phase(&window, first, s).unwrap()).collect();
+    let n = 512 * 512;
+    let mut mask: Vec<bool> = (0..n).map(|i| maps.iter().all(|m| m.mask[i])).collect();
+    let valid = mask.iter().filter(|&&m| m).count();
+    let period = |k: usize| rig.fringes[order_of_sets[k]].period;
+    let mut order = temporal::coarsest_order(&maps[0].phase, &mask, period(0), rig.projector.width as f64).unwrap();
+    for k in 1..3 {
+        order = temporal::refine_order(
+            &maps[k - 1].phase,
+            &order,
+            period(k - 1),
+            &maps[k].phase,
+            period(k),
+            &mut mask,
+            512,
+            512,
+            &cfg.temporal,
+        )
+        .unwrap();
+    }
+    let resolved = mask.iter().filter(|&&m| m).count();
+    let fine = &maps[2];
+    let mut expected = Points::default();
+    for q in (0..n).filter(|&q| mask[q]) {
+        let col = (fine.phase[q] as f64 + TAU * order[q] as f64) * period(2) / TAU;
+        if !(-0.5..=rig.projector.width as f64 - 0.5).contains(&col) {
+            continue;
+        }
+        let Some(x) = dec.triangulator().point(q, col) else { continue };
+        if !(700.0..=1100.0).contains(&x[2]) {
+            continue;
+        }
+        expected.u.push((q % 512) as u16);
+        expected.v.push((q / 512) as u16);
+        expected.x.push(x[0] as f32);
+        expected.y.push(x[1] as f32);
+        expected.z.push(x[2] as f32);
+        expected.quality.push(fine.modulation[q]);
+    }
+    assert!(expected.len() > 100_000, "{} points: the scene should fill most of the image", expected.len());
+    assert!(resolved < valid, "the noisy sphere's rim should fail the tolerance somewhere");
+    assert!(expected.len() < resolved, "the depth range should reject some points");
+    assert_eq!(out.stats.valid_pixels, valid);
+    assert_eq!(out.stats.pixels_dropped, valid - resolved);
+    assert_eq!(out.stats.pixels_rejected, resolved - expected.len());
+    assert!(out.points == expected, "points differ from the definition");
+}

@@ -36,16 +36,20 @@ fn intersect(projector: &Projector, n: [f64; 2], column: f64) -> Option<[f64; 3]
 
 #[inline]
 fn solve(p1: f64, p3: f64, t1: f64, t3: f64, a: f64) -> Option<f64> {
+    let (s, ok) = solve_flag(p1, p3, t1, t3, a);
+    ok.then_some(s)
+}
+
+/// [`solve`] without branches (for loops that vectorise): the depth and whether it is
+/// valid.
+#[inline(always)]
+fn solve_flag(p1: f64, p3: f64, t1: f64, t3: f64, a: f64) -> (f64, bool) {
     let den = p1 - a * p3;
-    if den.is_nan() || den.abs() <= MIN_DEN {
-        return None;
-    }
     let s = (a * t3 - t1) / den;
-    // In front of the camera and of the projector.
-    if !(s.is_finite() && s > 0.0 && s * p3 + t3 > 0.0) {
-        return None;
-    }
-    Some(s)
+    // A plane (nearly) parallel to the ray gives none; else in front of the camera and
+    // of the projector.
+    let ok = !den.is_nan() & (den.abs() > MIN_DEN) & s.is_finite() & (s > 0.0) & (s * p3 + t3 > 0.0);
+    (s, ok)
 }
 
 /// Per-pixel cache of undistorted rays for one calibration.
@@ -117,16 +121,29 @@ impl Triangulator {
     /// undistorted gives `None`.
     #[inline]
     pub fn point(&self, p: usize, column: f64) -> Option<[f64; 3]> {
-        let [p1, p3] = self.dots[p];
+        let (x, ok) = self.point_flag(p, column);
+        ok.then_some(x)
+    }
+
+    /// [`point`](Self::point) without branches: the point and whether it is valid (the
+    /// point is meaningless when not).
+    #[inline(always)]
+    pub fn point_flag(&self, p: usize, column: f64) -> ([f64; 3], bool) {
+        self.point_flag_with(self.dots[p], self.rays[p], column)
+    }
+
+    /// [`point_flag`](Self::point_flag) from a pixel's entries of [`rows`](Self::rows).
+    #[inline(always)]
+    pub fn point_flag_with(&self, dot: [f64; 2], ray: [f64; 2], column: f64) -> ([f64; 3], bool) {
         let a = (column - self.cx) * self.inv_fx;
-        let s = solve(p1, p3, self.t1, self.t3, a)?;
-        let n = self.rays[p];
-        let x = [s * n[0], s * n[1], s];
-        if x.iter().all(|c| c.is_finite()) {
-            Some(x)
-        } else {
-            None
-        }
+        let (s, ok) = solve_flag(dot[0], dot[1], self.t1, self.t3, a);
+        let x = [s * ray[0], s * ray[1], s];
+        (x, ok & x[0].is_finite() & x[1].is_finite() & x[2].is_finite())
+    }
+
+    /// The cached `(r1 . r, r3 . r)` and rays of pixels `start .. start + len`.
+    pub fn rows(&self, start: usize, len: usize) -> (&[[f64; 2]], &[[f64; 2]]) {
+        (&self.dots[start..start + len], &self.rays[start..start + len])
     }
 
     /// Normalised undistorted coordinates of pixel index `p`.

@@ -1,0 +1,323 @@
+//! Row-by-row decoding: the triangulation limits shared by both paths, and the temporal
+//! path when the coarsest set covers the projector.
+//!
+//! In that case every pixel's fringe order follows from its own phases (the coarsest
+//! set's cut, then one [`temporal::refine_pixel`] per finer set), so a frame need not go
+//! through whole-frame maps: [`decode_temporal`] takes a block of rows at a time, blocks
+//! in parallel, and for each row computes the phase of every set
+//! ([`PhaseKernel::span`]), the orders and the points, on buffers of one row per set
+//! that stay in the L1 cache. Each pass over a row is written without branches, as a
+//! pass over arrays, so that it vectorises (AVX2 when the CPU has it, chosen at run
+//! time); only the final compaction of the accepted points branches. The arithmetic per
+//! pixel is that of the map-based path (the same functions), so the points are the same
+//! bit for bit whichever path, CPU or thread count.
+
+use rayon::prelude::*;
+use std::f64::consts::TAU;
+
+use super::phase::Sample;
+use super::temporal;
+use super::triangulate::Triangulator;
+use super::{DecodeStats, Decoder, Points};
+
+/// The acceptance limits of triangulation for one set: projector columns, depth range,
+/// and the scale from absolute phase to column.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Limits {
+    pub columns: f64,
+    pub z0: f64,
+    pub z1: f64,
+    pub scale: f64,
+}
+
+impl Limits {
+    /// The point of a pixel with wrapped phase `phase`, order `order` and modulation
+    /// `modulation`, from its entries of [`Triangulator::rows`], and whether it is
+    /// accepted: not when its column falls outside the projector, the ray misses the
+    /// column plane, the depth is out of range or anything is not finite. Branch-free.
+    #[inline(always)]
+    fn point_flag_with(
+        &self,
+        tri: &Triangulator,
+        dot: [f64; 2],
+        ray: [f64; 2],
+        phase: f32,
+        order: i32,
+        modulation: f32,
+    ) -> ([f32; 3], bool) {
+        let col = (phase as f64 + TAU * order as f64) * self.scale;
+        let inside = (col >= -0.5) & (col <= self.columns - 0.5);
+        let (x, ok) = tri.point_flag_with(dot, ray, col);
+        let depth = (x[2] >= self.z0) & (x[2] <= self.z1);
+        let xf = [x[0] as f32, x[1] as f32, x[2] as f32];
+        let finite = xf[0].is_finite() & xf[1].is_finite() & xf[2].is_finite() & modulation.is_finite();
+        (xf, inside & ok & depth & finite)
+    }
+}
+
+/// Rows per parallel task.
+const ROWS: usize = 16;
+
+/// What one row pass needs besides its buffers.
+struct RowCtx<'a> {
+    w: usize,
+    /// Sets, coarsest first.
+    ns: usize,
+    /// Wrapped phase of the coarsest set below which its order is 1.
+    cut: f64,
+    /// Period ratio of each step of the hierarchy (coarser over finer).
+    ratios: &'a [f64],
+    tolerance: f64,
+    lim: Limits,
+    tri: &'a Triangulator,
+}
+
+/// Buffers of one row: phase, offset, modulation and mask of every set (set-major),
+/// then the order, the acceptance flags and the points of the row.
+struct RowBuf {
+    ph: Vec<f32>,
+    of: Vec<f32>,
+    md: Vec<f32>,
+    mk: Vec<bool>,
+    order: Vec<i32>,
+    ok: Vec<bool>,
+    keep: Vec<bool>,
+    /// x, y and z of the row's points, one after the other.
+    xyz: Vec<f32>,
+}
+
+impl RowBuf {
+    fn new(ns: usize, w: usize) -> RowBuf {
+        RowBuf {
+            ph: vec![0.0; ns * w],
+            of: vec![0.0; ns * w],
+            md: vec![0.0; ns * w],
+            mk: vec![false; ns * w],
+            order: vec![0; w],
+            ok: vec![false; w],
+            keep: vec![false; w],
+            xyz: vec![0.0; 3 * w],
+        }
+    }
+}
+
+/// See the module documentation. Fills `valid_pixels`, `pixels_dropped` (temporal
+/// inconsistency) and `pixels_rejected` of `stats`.
+pub(super) fn decode_temporal<T: Sample>(
+    d: &Decoder,
+    images: &[&[T]],
+    first_image: usize,
+    stats: &mut DecodeStats,
+) -> Points {
+    let (w, h) = (d.tri.width, d.tri.height);
+    let p = d.patterns();
+    let rot = first_image % p;
+    let sets = &d.by_period;
+    let ns = sets.len();
+    // The step images of each set, coarsest set first.
+    let steps: Vec<Vec<&[T]>> = sets
+        .iter()
+        .map(|&s| (0..d.rig.fringes[s].steps as usize).map(|k| images[(d.set_start[s] + k + p - rot) % p]).collect())
+        .collect();
+    let period = |i: usize| d.rig.fringes[sets[i]].period;
+    let cut = temporal::coarsest_cut(period(0), d.rig.projector.width as f64)
+        .expect("the caller checked that the coarsest set covers the projector");
+    let ratios: Vec<f64> = (1..ns).map(|i| period(i - 1) / period(i)).collect();
+    let ctx = RowCtx {
+        w,
+        ns,
+        cut,
+        ratios: &ratios,
+        tolerance: d.cfg.temporal.tolerance,
+        lim: d.limits(period(ns - 1)),
+        tri: &d.tri,
+    };
+    let blocks: Vec<(Points, [usize; 3])> = (0..h.div_ceil(ROWS))
+        .into_par_iter()
+        .map(|b| {
+            let mut buf = RowBuf::new(ns, w);
+            let rows = ((b + 1) * ROWS).min(h) - b * ROWS;
+            let mut out = BlockPoints::new(rows * w);
+            // (valid, resolved, kept)
+            let mut count = [0usize; 3];
+            for j in b * ROWS..b * ROWS + rows {
+                for (si, st) in steps.iter().enumerate() {
+                    let r = si * w..(si + 1) * w;
+                    d.kernels[sets[si]].span(
+                        st,
+                        j * w,
+                        &mut buf.ph[r.clone()],
+                        &mut buf.of[r.clone()],
+                        &mut buf.md[r.clone()],
+                        &mut buf.mk[r],
+                    );
+                }
+                let c = row_points(&ctx, j, &mut buf);
+                for k in 0..3 {
+                    count[k] += c[k];
+                }
+                out.push_row(j, &buf.xyz, &buf.md[(ns - 1) * w..ns * w], &buf.keep);
+            }
+            let pts = out.finish();
+            (pts, count)
+        })
+        .collect();
+    let mut parts = Vec::with_capacity(blocks.len());
+    let mut count = [0usize; 3];
+    for (pts, c) in blocks {
+        parts.push(pts);
+        for k in 0..3 {
+            count[k] += c[k];
+        }
+    }
+    stats.valid_pixels = count[0];
+    stats.pixels_dropped = count[0] - count[1];
+    stats.pixels_rejected = count[1] - count[2];
+    Points::join(parts)
+}
+
+simd_dispatch! {
+    /// Orders and points of row `j` from its phase buffers: `buf.keep` marks the accepted
+    /// points, `buf.xyz` holds them. Returns the counts (valid in every set, resolved,
+    /// kept).
+    fn row_points(ctx: &RowCtx, j: usize, buf: &mut RowBuf) -> [usize; 3] => row_points_any
+}
+
+#[inline(always)]
+fn row_points_any(ctx: &RowCtx, j: usize, buf: &mut RowBuf) -> [usize; 3] {
+    let w = ctx.w;
+    let RowBuf { ph, md, mk, order, ok, keep, xyz, .. } = buf;
+    // Valid in every set; the coarsest set's order.
+    ok.copy_from_slice(&mk[..w]);
+    for si in 1..ctx.ns {
+        for (o, &m) in ok.iter_mut().zip(&mk[si * w..(si + 1) * w]) {
+            *o &= m;
+        }
+    }
+    let valid = ok.iter().filter(|&&o| o).count();
+    for (o, &x) in order.iter_mut().zip(&ph[..w]) {
+        *o = i32::from((x as f64) < ctx.cut);
+    }
+    // Down the hierarchy.
+    for si in 1..ctx.ns {
+        let (coarse, fine) = (&ph[(si - 1) * w..si * w], &ph[si * w..(si + 1) * w]);
+        let ratio = ctx.ratios[si - 1];
+        for i in 0..w {
+            let (k, good) = temporal::refine_flag(coarse[i], order[i], ratio, fine[i], ctx.tolerance);
+            order[i] = if good { k } else { order[i] };
+            ok[i] &= good;
+        }
+    }
+    let resolved = ok.iter().filter(|&&o| o).count();
+    let (phf, mdf) = (&ph[(ctx.ns - 1) * w..ctx.ns * w], &md[(ctx.ns - 1) * w..ctx.ns * w]);
+    let kept = triangulate_row_any(&ctx.lim, ctx.tri, j * w, phf, order, mdf, ok, xyz, keep);
+    [valid, resolved, kept]
+}
+
+simd_dispatch! {
+    /// The points of one row of `w = phase.len()` pixels starting at pixel index `start`:
+    /// `xyz` (x, y and z, one row after the other) and `keep` (valid in `valid` and
+    /// accepted by `lim`). Returns the number kept. Branch-free, so that it vectorises.
+    pub(super) fn triangulate_row(
+        lim: &Limits,
+        tri: &Triangulator,
+        start: usize,
+        phase: &[f32],
+        order: &[i32],
+        modulation: &[f32],
+        valid: &[bool],
+        xyz: &mut [f32],
+        keep: &mut [bool],
+    ) -> usize => triangulate_row_any
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn triangulate_row_any(
+    lim: &Limits,
+    tri: &Triangulator,
+    start: usize,
+    phase: &[f32],
+    order: &[i32],
+    modulation: &[f32],
+    valid: &[bool],
+    xyz: &mut [f32],
+    keep: &mut [bool],
+) -> usize {
+    let w = phase.len();
+    let (dots, rays) = tri.rows(start, w);
+    let (order, modulation, valid, keep) = (&order[..w], &modulation[..w], &valid[..w], &mut keep[..w]);
+    let (xs, rest) = xyz.split_at_mut(w);
+    let (ys, zs) = rest.split_at_mut(w);
+    let (ys, zs) = (&mut ys[..w], &mut zs[..w]);
+    for i in 0..w {
+        let (x, good) = lim.point_flag_with(tri, dots[i], rays[i], phase[i], order[i], modulation[i]);
+        xs[i] = x[0];
+        ys[i] = x[1];
+        zs[i] = x[2];
+        keep[i] = valid[i] & good;
+    }
+    keep.iter().filter(|&&k| k).count()
+}
+
+/// The points of a block of rows. Each row is compacted straight into the block's
+/// columns: every pixel is written at a cursor in the columns' spare capacity, and the
+/// cursor advances by one per accepted point (no branch per pixel). The columns are
+/// reserved up front but never filled beforehand.
+pub(super) struct BlockPoints {
+    pts: Points,
+}
+
+impl BlockPoints {
+    /// For about `points` points (more are accepted: each row reserves its own room).
+    pub fn new(points: usize) -> BlockPoints {
+        BlockPoints { pts: Points::with_capacity(points) }
+    }
+
+    /// Appends the kept pixels of row `j` (`xyz` as [`triangulate_row`] writes it,
+    /// quality `modulation`).
+    pub fn push_row(&mut self, j: usize, xyz: &[f32], modulation: &[f32], keep: &[bool]) {
+        let w = keep.len();
+        let (xs, ys, zs, md) = (&xyz[..w], &xyz[w..2 * w], &xyz[2 * w..3 * w], &modulation[..w]);
+        let p = &mut self.pts;
+        p.u.reserve(w);
+        p.v.reserve(w);
+        p.x.reserve(w);
+        p.y.reserve(w);
+        p.z.reserve(w);
+        p.quality.reserve(w);
+        let m = {
+            let (u, v) = (&mut p.u.spare_capacity_mut()[..w], &mut p.v.spare_capacity_mut()[..w]);
+            let (x, y) = (&mut p.x.spare_capacity_mut()[..w], &mut p.y.spare_capacity_mut()[..w]);
+            let (z, q) = (&mut p.z.spare_capacity_mut()[..w], &mut p.quality.spare_capacity_mut()[..w]);
+            let mut m = 0;
+            for i in 0..w {
+                // `m <= i < w`: the slot exists; it is overwritten unless the pixel is
+                // kept.
+                u[m].write(i as u16);
+                v[m].write(j as u16);
+                x[m].write(xs[i]);
+                y[m].write(ys[i]);
+                z[m].write(zs[i]);
+                q[m].write(md[i]);
+                m += usize::from(keep[i]);
+            }
+            m
+        };
+        // SAFETY: slots `len .. len + m` of every column were written above (each slot
+        // below the final cursor holds a kept pixel), and `m <= w` fits the reserve.
+        unsafe {
+            let n = p.u.len() + m;
+            p.u.set_len(n);
+            p.v.set_len(n);
+            p.x.set_len(n);
+            p.y.set_len(n);
+            p.z.set_len(n);
+            p.quality.set_len(n);
+        }
+    }
+
+    pub fn finish(self) -> Points {
+        self.pts
+    }
+}
