@@ -3,7 +3,7 @@
 //! - decoding one 512 x 512 3-D frame, spatial (the paper's single 3-step set with the
 //!   marker) and temporal (two sets) (issue 4), one frame at a time (latency) and as a
 //!   stream of 8 frames decoded in parallel the way `fringe.decode` decodes a sequence
-//!   (throughput, in frames/s);
+//!   (throughput, in frames/s), the spatial one also with 24-bit sort keys;
 //! - LLE of 150 frames x 24,000 and of 10,000 frames x 300 dimensions, and the GRBF fit
 //!   of 3 subjects at d = 24,000 (issue 7; tools/bench_sklearn.py times scikit-learn and
 //!   scipy on the same inputs, results in tools/bench_learn_result.txt);
@@ -89,6 +89,17 @@ fn bench_decode(c: &mut Criterion) {
     g.bench_function("temporal_two_sets", |b| {
         b.iter(|| {
             let out: Vec<_> = (0..STREAM).into_par_iter().map(|_| dec2.decode(&refs2, 0).unwrap()).collect();
+            std::hint::black_box(out)
+        })
+    });
+    // fringe.decode's `sort_key_bits = 24` (the default is 12): two radix passes, an
+    // order indistinguishable from an exact sort.
+    let mut cfg24 = DecodeConfig::default();
+    cfg24.spatial.key_bits = 24;
+    let dec24 = Decoder::new(&rig, &cfg24).unwrap();
+    g.bench_function("spatial_marker_24_bit_keys", |b| {
+        b.iter(|| {
+            let out: Vec<_> = (0..STREAM).into_par_iter().map(|_| dec24.decode(&refs, 0).unwrap()).collect();
             std::hint::black_box(out)
         })
     });

@@ -38,6 +38,7 @@ impl Op for FringeDecode {
             ParamDecl::new("saturation", ParamTy::Float { min: Some(0.0), max: Some(1.0) }, d.mask.saturation as f64, "a pixel with any step at or above this fraction of full scale is saturated"),
             ParamDecl::new("max_phase_step", ParamTy::Float { min: Some(0.0), max: None }, d.spatial.max_phase_step as f64, "spatial: mask pixels whose wrapped phase jumps more than this (rad) to a neighbour (grazing silhouettes); >= pi gives plain Herráez"),
             ParamDecl::new("min_group_size", ParamTy::Int { min: Some(1), max: None }, d.spatial.min_group_size as i64, "spatial: smaller unwrapped groups are dropped"),
+            ParamDecl::new("sort_key_bits", ParamTy::Int { min: Some(1), max: Some(32) }, d.spatial.key_bits as i64, "spatial: edges are merged in order of the top this many bits of their f32 reliability, ties in raster order. 12 (one radix pass, bins 6-12% wide) sorts faster and merges in a better memory order than 24 (two passes, relative resolution 2^-15, indistinguishable from an exact sort): 512 x 512 spatial decode as a stream of frames 122 against 103 frames/s; it may pick other edges among nearly equally reliable ones (acquire.toml, 60 face frames: fewer than one point per frame of 76K-81K differs, errors the same)"),
             ParamDecl::new("unresolved", ParamTy::Choice(vec!["drop", "prior"]), "drop", "spatial: groups the marker does not reach are dropped, or placed by the working-distance prior"),
             ParamDecl::new(
                 "marker_hint_frames",
@@ -94,7 +95,7 @@ impl Op for FringeDecode {
             spatial: super::kernel::SpatialParams {
                 max_phase_step: p.f64("max_phase_step")? as f32,
                 min_group_size: p.usize("min_group_size")?,
-                ..d.spatial
+                key_bits: p.usize("sort_key_bits")? as u32,
             },
             unresolved: if p.str("unresolved")? == "prior" { Unresolved::Prior } else { Unresolved::Drop },
             ..d

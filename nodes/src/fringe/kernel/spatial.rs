@@ -8,7 +8,8 @@
 //! neighbours, get the fixed value [`UNRELIABLE`] (scikit-image's implementation gives
 //! them 9999999 plus a random number; a constant keeps us deterministic). Every edge
 //! between two valid 4-neighbours gets the sum of its pixels' values; edges are visited
-//! in increasing order (a stable radix sort, so ties are broken by edge index) and each
+//! in increasing order of the top [`SpatialParams::key_bits`] bits of that sum (a stable
+//! radix sort, so ties are broken by edge index) and each
 //! edge merges the groups of its pixels with the relative multiple of 2 pi that makes
 //! the phase difference across the edge lie in [-pi, pi]. Groups are kept in a
 //! union-find forest whose links carry the relative fringe order (Kruskal's algorithm:
@@ -45,16 +46,19 @@ pub struct SpatialParams {
     /// pixel with the default rig. Any value >= pi disables the test (plain Herráez).
     pub max_phase_step: f32,
     /// Precision of the reliability sort: edges are ordered by the top `key_bits` bits
-    /// of their `f32` reliability (1..=32), ties in raster order. Default 24 (relative
-    /// resolution 2^-15, two radix passes): indistinguishable from a full sort. Lower
-    /// values (e.g. 12: one pass, about 9 % bins) are faster and differ from the exact
-    /// order only among edges of nearly equal reliability.
+    /// of their `f32` reliability (1..=32), ties in raster order. Default 12 (since
+    /// fringe.decode v8): one radix pass, bins 6-12 % wide, and a merge whose accesses
+    /// follow raster order within a bin, which is faster (512 x 512 spatial decode as a
+    /// stream, 103 -> 122 frames/s) and differs from the exact order only among edges of
+    /// nearly equal reliability: on acquire.toml's 60 face frames the decoded points
+    /// differ by less than one per frame of 76K-81K, with the same errors. 24 (relative
+    /// resolution 2^-15, two passes) is indistinguishable from a full sort.
     pub key_bits: u32,
 }
 
 impl Default for SpatialParams {
     fn default() -> Self {
-        SpatialParams { min_group_size: 50, max_phase_step: 2.0, key_bits: 24 }
+        SpatialParams { min_group_size: 50, max_phase_step: 2.0, key_bits: 12 }
     }
 }
 
