@@ -14,6 +14,12 @@
 //!    ([`triangulate`]); points outside the projector, outside `depth_range` or
 //!    non-finite are filtered, so no NaN or infinity ever leaves.
 //!
+//! When every pixel's order follows from its own phases (temporal, with a coarsest set
+//! that covers the projector), the three steps run a row at a time instead of over
+//! whole-frame maps (`rows.rs`); the points are the same bit for bit. The per-pixel passes
+//! are branch-free loops over rows, compiled for the baseline and for AVX2 and picked at
+//! run time by `simd_dispatch!`, with the same bits either way.
+//!
 //! Windows: a 3-D frame starting at camera image `s` uses images `s .. s+P`; image
 //! `s+m` shows pattern `(s+m) mod P`. Block mode uses `s = f P`, sliding mode `s = f`
 //! (the paper's 120 Hz mode); [`Decoder::decode`] takes `s` and undoes the rotation.

@@ -8,7 +8,8 @@
 //! ([`PhaseKernel::span`]), the orders and the points, on buffers of one row per set
 //! that stay in the L1 cache. Each pass over a row is written without branches, as a
 //! pass over arrays, so that it vectorises (AVX2 when the CPU has it, chosen at run
-//! time); only the final compaction of the accepted points branches. The arithmetic per
+//! time); the compaction of the accepted points writes every pixel at a cursor that
+//! advances only for the accepted ones ([`BlockPoints`]). The arithmetic per
 //! pixel is that of the map-based path (the same functions), so the points are the same
 //! bit for bit whichever path, CPU or thread count.
 

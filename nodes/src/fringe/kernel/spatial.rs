@@ -317,7 +317,7 @@ impl EdgeRow {
         let mut k = 0;
         for i in 0..w {
             let p = (base + i) as u64;
-            let r = m[i] & (i + 1 < w) && m[(i + 1).min(w - 1)];
+            let r = m[i] & (i + 1 < w) & m[(i + 1).min(w - 1)];
             let d = match below {
                 Some((mb, _, _)) => m[i] & mb[i],
                 None => false,
