@@ -385,12 +385,15 @@ impl Decoder {
     }
 
     fn phase_of<T: Sample>(&self, images: &[&[T]], first_image: usize, s: usize) -> Result<PhaseMap, DecodeError> {
+        Ok(self.kernels[s].map(&self.steps_of(images, first_image, s), self.tri.width, self.tri.height))
+    }
+
+    /// The step images of set `s` in a window starting at capture image `first_image`:
+    /// pattern index q sits at window position (q - first_image) mod P.
+    fn steps_of<'a, T: Sample>(&self, images: &[&'a [T]], first_image: usize, s: usize) -> Vec<&'a [T]> {
         let p = self.patterns();
         let rot = first_image % p;
-        let set = &self.rig.fringes[s];
-        // Pattern index q sits at window position (q - first_image) mod P.
-        let steps: Vec<&[T]> = (0..set.steps as usize).map(|k| images[(self.set_start[s] + k + p - rot) % p]).collect();
-        wrapped_phase_set(&steps, &self.tri, self.rig.full_scale() as f32, &self.cfg.mask)
+        (0..self.rig.fringes[s].steps as usize).map(|k| images[(self.set_start[s] + k + p - rot) % p]).collect()
     }
 
     /// Decodes one 3-D frame. `images` are the P camera images of the window in capture
@@ -591,10 +594,10 @@ impl Decoder {
                 let cap = valid[j0 * w..j1 * w].iter().filter(|&&v| v).count();
                 let mut out = rows::BlockPoints::new(cap);
                 let (mut xyz, mut keep) = (vec![0f32; 3 * w], vec![false; w]);
-                let mut rejected = 0usize;
+                let mut kept = 0usize;
                 for j in j0..j1 {
                     let r = j * w..(j + 1) * w;
-                    let kept = rows::triangulate_row(
+                    kept += rows::triangulate_row(
                         &lim,
                         &self.tri,
                         j * w,
@@ -605,11 +608,10 @@ impl Decoder {
                         &mut xyz,
                         &mut keep,
                     );
-                    rejected += valid[r].iter().filter(|&&v| v).count() - kept;
                     out.push_row(j, &xyz, &m.modulation[j * w..(j + 1) * w], &keep);
                 }
-                let pts = out.finish();
-                (pts, rejected)
+                // Valid pixels the triangulation did not accept.
+                (out.finish(), cap - kept)
             })
             .collect();
         let mut parts = Vec::with_capacity(blocks.len());
@@ -626,13 +628,4 @@ impl Decoder {
         let [z0, z1] = self.cfg.depth_range;
         rows::Limits { columns: self.rig.projector.width as f64, z0, z1, scale: period / TAU }
     }
-}
-
-fn wrapped_phase_set<T: Sample>(
-    steps: &[&[T]],
-    tri: &Triangulator,
-    full_scale: f32,
-    mask: &MaskParams,
-) -> Result<PhaseMap, DecodeError> {
-    phase::wrapped_phase(steps, tri.width, tri.height, full_scale, mask)
 }

@@ -128,23 +128,7 @@ pub fn wrapped_phase<T: Sample>(
         return Err(DecodeError::BadConfig("full scale must be positive".into()));
     }
     params.validate()?;
-    let npix = width * height;
-    let mut phase = vec![0f32; npix];
-    let mut offset = vec![0f32; npix];
-    let mut modulation = vec![0f32; npix];
-    let mut mask = vec![false; npix];
-    if npix == 0 {
-        return Ok(PhaseMap { width, height, phase, offset, modulation, mask });
-    }
-    let k = PhaseKernel::new(n, full_scale, params);
-    let rows = phase
-        .par_chunks_mut(width)
-        .zip(offset.par_chunks_mut(width))
-        .zip(modulation.par_chunks_mut(width))
-        .zip(mask.par_chunks_mut(width))
-        .enumerate();
-    rows.for_each(|(row, (((ph, of), md), mk))| k.span(images, row * width, ph, of, md, mk));
-    Ok(PhaseMap { width, height, phase, offset, modulation, mask })
+    Ok(PhaseKernel::new(n, full_scale, params).map(images, width, height))
 }
 
 /// The per-pixel arithmetic of [`wrapped_phase`] for one set, on any run of pixels:
@@ -203,6 +187,26 @@ impl PhaseKernel {
             min_modulation: params.min_modulation,
             min_gamma: params.min_gamma,
         }
+    }
+
+    /// The whole maps of `width x height` step images (of the right size: see
+    /// [`wrapped_phase`] for the checked entry), rows in parallel.
+    pub fn map<T: Sample>(&self, images: &[&[T]], width: usize, height: usize) -> PhaseMap {
+        let npix = width * height;
+        let mut phase = vec![0f32; npix];
+        let mut offset = vec![0f32; npix];
+        let mut modulation = vec![0f32; npix];
+        let mut mask = vec![false; npix];
+        if npix > 0 {
+            let rows = phase
+                .par_chunks_mut(width)
+                .zip(offset.par_chunks_mut(width))
+                .zip(modulation.par_chunks_mut(width))
+                .zip(mask.par_chunks_mut(width))
+                .enumerate();
+            rows.for_each(|(row, (((ph, of), md), mk))| self.span(images, row * width, ph, of, md, mk));
+        }
+        PhaseMap { width, height, phase, offset, modulation, mask }
     }
 
     /// Pixels `start .. start + ph.len()` of the `N` step images: wrapped phase `ph`
@@ -404,7 +408,8 @@ mod tests {
         fl[1][5] = f32::NAN;
         fl[2][77] = f32::INFINITY;
         let k = PhaseKernel::new(4, 4095.0, &MaskParams::default());
-        let run = |portable: bool, f: &dyn Fn(&mut [f32], &mut [f32], &mut [f32], &mut [bool], bool)| {
+        type Span<'a> = &'a dyn Fn(&mut [f32], &mut [f32], &mut [f32], &mut [bool], bool);
+        let run = |portable: bool, f: Span| {
             let (mut ph, mut of, mut md, mut mk) =
                 (vec![1f32; 150], vec![1f32; 150], vec![1f32; 150], vec![false; 150]);
             f(&mut ph, &mut of, &mut md, &mut mk, portable);

@@ -111,15 +111,10 @@ pub(super) fn decode_temporal<T: Sample>(
     stats: &mut DecodeStats,
 ) -> Points {
     let (w, h) = (d.tri.width, d.tri.height);
-    let p = d.patterns();
-    let rot = first_image % p;
     let sets = &d.by_period;
     let ns = sets.len();
     // The step images of each set, coarsest set first.
-    let steps: Vec<Vec<&[T]>> = sets
-        .iter()
-        .map(|&s| (0..d.rig.fringes[s].steps as usize).map(|k| images[(d.set_start[s] + k + p - rot) % p]).collect())
-        .collect();
+    let steps: Vec<Vec<&[T]>> = sets.iter().map(|&s| d.steps_of(images, first_image, s)).collect();
     let period = |i: usize| d.rig.fringes[sets[i]].period;
     let cut = temporal::coarsest_cut(period(0), d.rig.projector.width as f64)
         .expect("the caller checked that the coarsest set covers the projector");

@@ -69,12 +69,17 @@ fn usable(phase: &[f32], mask: &[bool], w: usize, h: usize, limit: f32) -> Vec<b
     let check = limit < std::f32::consts::PI;
     let mut out = vec![false; w * h];
     out.par_chunks_mut(w).enumerate().for_each(|(j, row)| {
-        let at = |j: usize| (&phase[j * w..(j + 1) * w], &mask[j * w..(j + 1) * w]);
+        let at = |j| row_of(phase, mask, w, j);
         let up = (j > 0).then(|| at(j - 1));
         let down = (j + 1 < h).then(|| at(j + 1));
         usable_row_simd(at(j), up, down, limit, check, row)
     });
     out
+}
+
+/// Phase and mask of row `j` of rasters `w` wide.
+fn row_of<'a>(phase: &'a [f32], mask: &'a [bool], w: usize, j: usize) -> (&'a [f32], &'a [bool]) {
+    (&phase[j * w..(j + 1) * w], &mask[j * w..(j + 1) * w])
 }
 
 /// `|wrap(d)|` for `d` in [-2 pi, 2 pi], without branches; the same bits as
@@ -218,7 +223,7 @@ fn reliability(phase: &[f32], mask: &[bool], w: usize, h: usize) -> Vec<f32> {
         return rel;
     }
     rel.par_chunks_mut(w).enumerate().skip(1).take(h - 2).for_each(|(j, row)| {
-        let at = |j: usize| (&phase[j * w..(j + 1) * w], &mask[j * w..(j + 1) * w]);
+        let at = |j| row_of(phase, mask, w, j);
         reliability_row_simd(at(j - 1), at(j), at(j + 1), &mut row[1..w - 1])
     });
     rel
@@ -699,11 +704,8 @@ mod tests {
         for i in (0..w * h).step_by(11) {
             mask[i] = false;
         }
-        fn rows<'a>(ph: &'a [f32], mk: &'a [bool], w: usize, j: usize) -> (&'a [f32], &'a [bool]) {
-            (&ph[j * w..(j + 1) * w], &mk[j * w..(j + 1) * w])
-        }
         let (phase, mask) = (&phase[..], &mask[..]);
-        let at = |ph, mk, j| rows(ph, mk, w, j);
+        let at = |ph, mk, j| row_of(ph, mk, w, j);
         for j in 0..h {
             let up = (j > 0).then(|| at(phase, mask, j - 1));
             let down = (j + 1 < h).then(|| at(phase, mask, j + 1));

@@ -121,18 +121,13 @@ impl Triangulator {
     /// undistorted gives `None`.
     #[inline]
     pub fn point(&self, p: usize, column: f64) -> Option<[f64; 3]> {
-        let (x, ok) = self.point_flag(p, column);
+        let (x, ok) = self.point_flag_with(self.dots[p], self.rays[p], column);
         ok.then_some(x)
     }
 
-    /// [`point`](Self::point) without branches: the point and whether it is valid (the
-    /// point is meaningless when not).
-    #[inline(always)]
-    pub fn point_flag(&self, p: usize, column: f64) -> ([f64; 3], bool) {
-        self.point_flag_with(self.dots[p], self.rays[p], column)
-    }
-
-    /// [`point_flag`](Self::point_flag) from a pixel's entries of [`rows`](Self::rows).
+    /// [`point`](Self::point) without branches, from a pixel's entries of
+    /// [`rows`](Self::rows): the point and whether it is valid (the point is meaningless
+    /// when not).
     #[inline(always)]
     pub fn point_flag_with(&self, dot: [f64; 2], ray: [f64; 2], column: f64) -> ([f64; 3], bool) {
         let a = (column - self.cx) * self.inv_fx;

@@ -641,7 +641,10 @@ mod tests {
         (v, f)
     }
 
-    fn setup(slid: bool) -> (Camera, TextureFrame, TextureFrame, Vec<[f64; 3]>, Vec<[u32; 3]>, Vec<[f64; 3]>) {
+    /// Camera, reference and current texture frames, vertices, faces and normals.
+    type Scene = (Camera, TextureFrame, TextureFrame, Vec<[f64; 3]>, Vec<[u32; 3]>, Vec<[f64; 3]>);
+
+    fn setup(slid: bool) -> Scene {
         let cam = Rig::default_synthetic().camera;
         let f0 = TextureFrame::from_pixels(512, 512, &view(&cam, false), 1.5).unwrap();
         let f1 = TextureFrame::from_pixels(512, 512, &view(&cam, slid), 1.5).unwrap();
