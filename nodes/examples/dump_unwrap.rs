@@ -78,7 +78,12 @@ fn main() {
         .collect();
     cases.push(("ramp_full".into(), ph, vec![true; w * h]));
 
-    let exact = SpatialParams { min_group_size: 1, max_phase_step: std::f32::consts::PI, key_bits: 24 };
+    let exact = SpatialParams {
+        min_group_size: 1,
+        max_phase_step: std::f32::consts::PI,
+        max_curvature: std::f32::consts::TAU,
+        key_bits: 24,
+    };
     let fast = SpatialParams { key_bits: 12, ..exact.clone() };
     let pool1 = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
     let pool2 = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();

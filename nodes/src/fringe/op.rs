@@ -17,7 +17,8 @@ impl Op for FringeDecode {
     fn doc(&self) -> &'static str {
         "Decodes a capture into 3-D points (paper §2): N-step wrapped phase (any N >= 3) with offset, modulation and a \
          validity mask; unwrapping either temporal (hierarchical over all frequency sets) or spatial (quality-guided, \
-         Herráez et al. 2002, union-find merging) with the absolute fringe order from the cross marker, found along its \
+         Herráez et al. 2002, union-find merging; pixels where the phase kinks never join two groups: \
+         `max_phase_curvature`) with the absolute fringe order from the cross marker, found along its \
          epipolar line (in a frame where it is not, near a neighbouring frame's cross, on its vertical arms alone: \
          `marker_hint_frames`), or from the working-distance prior; groups neither reaches are dropped, never guessed; \
          triangulation of the undistorted camera ray with the projector's plane of constant column. Block windows (P \
@@ -25,18 +26,19 @@ impl Op for FringeDecode {
          120 Hz). Colour from the texture image when `textures` is connected. No NaN or infinite coordinate leaves."
     }
     fn version(&self) -> u32 {
-        8
+        9
     }
     fn params(&self) -> Vec<ParamDecl> {
         let d = DecodeConfig::default();
         vec![
             ParamDecl::new("unwrap", ParamTy::Choice(vec!["spatial", "temporal"]), "spatial", "spatial: one set plus marker or prior (the paper's); temporal: multi-frequency"),
             ParamDecl::new("window", ParamTy::Choice(vec!["block", "sliding"]), "block", "block: P images per 3-D frame; sliding: every image with the P - 1 before it"),
-            ParamDecl::new("min_modulation", ParamTy::Float { min: Some(0.0), max: Some(1.0) }, d.mask.min_modulation as f64, "minimum fringe modulation B (fraction of full scale)"),
-            ParamDecl::new("min_gamma", ParamTy::Float { min: Some(0.0), max: None }, d.mask.min_gamma as f64, "minimum data modulation B / A"),
-            ParamDecl::new("min_offset", ParamTy::Float { min: Some(0.0), max: Some(1.0) }, d.mask.min_offset as f64, "minimum offset A (fraction of full scale): background"),
-            ParamDecl::new("saturation", ParamTy::Float { min: Some(0.0), max: Some(1.0) }, d.mask.saturation as f64, "a pixel with any step at or above this fraction of full scale is saturated"),
-            ParamDecl::new("max_phase_step", ParamTy::Float { min: Some(0.0), max: None }, d.spatial.max_phase_step as f64, "spatial: mask pixels whose wrapped phase jumps more than this (rad) to a neighbour (grazing silhouettes); >= pi gives plain Herráez"),
+            ParamDecl::new("min_modulation", ParamTy::Float { min: Some(0.0), max: Some(1.0) }, shortest(d.mask.min_modulation), "minimum fringe modulation B (fraction of full scale)"),
+            ParamDecl::new("min_gamma", ParamTy::Float { min: Some(0.0), max: None }, shortest(d.mask.min_gamma), "minimum data modulation B / A"),
+            ParamDecl::new("min_offset", ParamTy::Float { min: Some(0.0), max: Some(1.0) }, shortest(d.mask.min_offset), "minimum offset A (fraction of full scale): background"),
+            ParamDecl::new("saturation", ParamTy::Float { min: Some(0.0), max: Some(1.0) }, shortest(d.mask.saturation), "a pixel with any step at or above this fraction of full scale is saturated"),
+            ParamDecl::new("max_phase_step", ParamTy::Float { min: Some(0.0), max: None }, shortest(d.spatial.max_phase_step), "spatial: mask pixels whose wrapped phase jumps more than this (rad) to a neighbour (grazing silhouettes); >= pi gives plain Herráez"),
+            ParamDecl::new("max_phase_curvature", ParamTy::Float { min: Some(0.0), max: None }, shortest(d.spatial.max_curvature), "spatial: take out of the unwrapping pixels whose wrapped second difference (any of Herráez's four directions) exceeds this (rad): kinks of the phase at occluding edges, where fringes that happen to line up would join a surface behind (neck, ear) one period off; >= 2 pi disables"),
             ParamDecl::new("min_group_size", ParamTy::Int { min: Some(1), max: None }, d.spatial.min_group_size as i64, "spatial: smaller unwrapped groups are dropped"),
             ParamDecl::new("sort_key_bits", ParamTy::Int { min: Some(1), max: Some(32) }, d.spatial.key_bits as i64, "spatial: edges are merged in order of the top this many bits of their f32 reliability, ties in raster order. 12 (one radix pass, bins 6-12% wide) sorts faster and merges in a better memory order than 24 (two passes, relative resolution 2^-15, indistinguishable from an exact sort): 512 x 512 spatial decode as a stream of frames 122 against 103 frames/s; it may pick other edges among nearly equally reliable ones (acquire.toml, 60 face frames: fewer than one point per frame of 76K-81K differs, errors the same)"),
             ParamDecl::new("unresolved", ParamTy::Choice(vec!["drop", "prior"]), "drop", "spatial: groups the marker does not reach are dropped, or placed by the working-distance prior"),
@@ -94,6 +96,7 @@ impl Op for FringeDecode {
             },
             spatial: super::kernel::SpatialParams {
                 max_phase_step: p.f64("max_phase_step")? as f32,
+                max_curvature: p.f64("max_phase_curvature")? as f32,
                 min_group_size: p.usize("min_group_size")?,
                 key_bits: p.usize("sort_key_bits")? as u32,
             },
@@ -381,6 +384,12 @@ fn marker_col(s: &[StatsRow], value: impl Fn(&MarkerHit) -> f64) -> arrow_array:
     std::sync::Arc::new(arrow_array::Float64Array::from(
         s.iter().map(|x| x.9.as_ref().map(&value)).collect::<Vec<Option<f64>>>(),
     ))
+}
+
+/// An `f32` default as the `f64` with the same shortest decimal form (0.15, not
+/// 0.15000000596046448), so that `faceflow ops` shows what was written.
+fn shortest(x: f32) -> f64 {
+    x.to_string().parse().unwrap_or(x as f64)
 }
 
 #[cfg(test)]

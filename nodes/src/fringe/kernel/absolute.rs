@@ -598,7 +598,9 @@ impl MarkerSearch {
     /// horizontal arm) the arm's camera position is the darkness-weighted centroid of its
     /// dark lit pixels, and the group's unwrapped phase there is interpolated linearly
     /// between the nearest group pixels left and right of the dark run (at most 3 pixels
-    /// beyond it). The median over the rows of the group most of them touch gives the
+    /// beyond it), or extrapolated from the two nearest pixels of one side when the
+    /// other has no group pixel within reach (a cut line of the unwrapper, or a
+    /// dropped island, right beside the arm). The median over the rows of the group most of them touch gives the
     /// order; the residual is the marker phase minus that median after removing the
     /// order (radians, in [-pi, pi]). `None` when fewer than `min_support` rows give a
     /// value.
@@ -626,9 +628,16 @@ impl MarkerSearch {
                 (groups.label[row + x] != NO_GROUP).then_some(x)
             });
             let right = (1..=3).map(|d| xr + d).filter(|&x| x < w).find(|&x| groups.label[row + x] != NO_GROUP);
-            let (Some(il), Some(ir)) = (left, right) else { continue };
+            let (il, ir) = match (left, right) {
+                (Some(il), Some(ir)) => (il, ir),
+                // One side only (the other lies in a cut line or a dropped island within
+                // reach): extrapolate from its two nearest pixels, if both are grouped.
+                (Some(il), None) if il > 0 => (il - 1, il),
+                (None, Some(ir)) if ir + 1 < w => (ir, ir + 1),
+                _ => continue,
+            };
             let (pl, pr) = (row + il, row + ir);
-            if groups.label[pl] != groups.label[pr] {
+            if groups.label[pl] != groups.label[pr] || groups.label[pl] == NO_GROUP {
                 continue;
             }
             let (fl, fr) = (unwrapped(pl), unwrapped(pr));

@@ -18,6 +18,17 @@
 //! of groups: the merges, and hence the result up to one constant per connected group,
 //! are the same.
 //!
+//! Two masks come before the graph is built: pixels with a first difference above
+//! [`SpatialParams::max_phase_step`] to a neighbour (fringes compressed at grazing
+//! silhouettes), and pixels with a wrapped second difference above
+//! [`SpatialParams::max_curvature`] in one of D's four directions (kinks of the phase
+//! at occluding edges, across which the fringes can line up one period off). Both are
+//! quality thresholds in the manner of quality-guided unwrappers with a quality mask
+//! (Ghiglia and Pritt, "Two-Dimensional Phase Unwrapping", 1998, ch. 4; Zhang, Li and
+//! Yau, "Multilevel quality-guided phase unwrapping algorithm for real-time
+//! three-dimensional shape reconstruction", Applied Optics 46(1), 2007); with both
+//! disabled the unwrapper is plain Herráez.
+//!
 //! The result is an integer fringe order per pixel relative to its group, so that the
 //! unwrapped phase is `phase + 2 pi order` exactly.
 
@@ -45,6 +56,29 @@ pub struct SpatialParams {
     /// is where single-set unwrapping aliases; ordinary surfaces step 0.4-1.3 rad per
     /// pixel with the default rig. Any value >= pi disables the test (plain Herráez).
     pub max_phase_step: f32,
+    /// Pixels whose wrapped second difference in any of the four directions of
+    /// Herráez's D (horizontal, vertical, both diagonals; each direction counted where
+    /// its three pixels are valid, so also next to the mask) exceeds this (radians,
+    /// absolute) are taken out of the unwrapping graph; their neighbours keep the
+    /// reliabilities computed with them. Default 0.4 (since fringe.decode v9). A kink
+    /// in the phase is where a surface ends behind another: along an occluding edge
+    /// parallel to the epipolar lines there is neither shadow nor overlap, the phase
+    /// jump is whatever the depth jump makes it, and where it comes close to a whole
+    /// period the fringes line up across the edge and plain Herráez joins the surface
+    /// behind (a neck below the jaw, an ear) to the face one period off. Where the
+    /// fringe frequency changes there, the cut separates them: on acquire.toml's 60
+    /// spatial frames, s3's ear and neck (2.4K points per frame over 1 mm before) and
+    /// s1's neck on frame 0; 0.5 let s3's through on some frames. Where the frequency
+    /// happens to match as well (s1's jaw on frames 1-19) there is no kink and the
+    /// neck still joins. On the face, second differences are about 0.04 (median).
+    ///
+    /// After the merge the groups grow back into the cut pixels: a cut pixel whose
+    /// grouped 4-neighbours all belong to one group and agree on its order joins it,
+    /// in passes until nothing changes, so cut pixels extend a group but never join
+    /// two (a pixel touching two groups stays out); on a face this gives back nearly
+    /// all of them (completeness of s2, which has no occluding edge of this kind,
+    /// 0.982 without the cut, 0.980 with it). Any value >= 2 pi disables the test.
+    pub max_curvature: f32,
     /// Precision of the reliability sort: edges are ordered by the top `key_bits` bits
     /// of their `f32` reliability (1..=32), ties in raster order. Default 12 (since
     /// fringe.decode v8): one radix pass, bins 6-12 % wide, and a merge whose accesses
@@ -58,7 +92,7 @@ pub struct SpatialParams {
 
 impl Default for SpatialParams {
     fn default() -> Self {
-        SpatialParams { min_group_size: 50, max_phase_step: 2.0, key_bits: 12 }
+        SpatialParams { min_group_size: 50, max_phase_step: 2.0, max_curvature: 0.4, key_bits: 12 }
     }
 }
 
@@ -147,7 +181,7 @@ simd_dispatch! {
 
 simd_dispatch! {
     /// [`reliability_row`] in the AVX2 build when the CPU has it.
-    fn reliability_row_simd(above: (&[f32], &[bool]), at: (&[f32], &[bool]), below: (&[f32], &[bool]), out: &mut [f32]) => reliability_row
+    fn reliability_row_simd(above: (&[f32], &[bool]), at: (&[f32], &[bool]), below: (&[f32], &[bool]), limit: f32, out: &mut [f32]) => reliability_row
 }
 
 simd_dispatch! {
@@ -215,16 +249,20 @@ fn jump(a: f32, b: f32) -> i32 {
     i32::from(d > std::f32::consts::PI) - i32::from(d < -std::f32::consts::PI)
 }
 
-/// Pixel reliabilities (Herráez's D^2), rows in parallel; each row is one branch-free
-/// pass over slices of the three rows, which vectorises.
-fn reliability(phase: &[f32], mask: &[bool], w: usize, h: usize) -> Vec<f32> {
+/// Reliability value of a pixel whose second difference exceeds `max_curvature`.
+const CUT: f32 = f32::INFINITY;
+
+/// Pixel reliabilities (Herráez's D^2), or [`CUT`] where a wrapped second difference
+/// exceeds `limit` in absolute value; rows in parallel, each row one branch-free pass
+/// over slices of the three rows, which vectorises.
+fn reliability(phase: &[f32], mask: &[bool], w: usize, h: usize, limit: f32) -> Vec<f32> {
     let mut rel = vec![UNRELIABLE; w * h];
     if w < 3 || h < 3 {
         return rel;
     }
     rel.par_chunks_mut(w).enumerate().skip(1).take(h - 2).for_each(|(j, row)| {
         let at = |j| row_of(phase, mask, w, j);
-        reliability_row_simd(at(j - 1), at(j), at(j + 1), &mut row[1..w - 1])
+        reliability_row_simd(at(j - 1), at(j), at(j + 1), limit, &mut row[1..w - 1])
     });
     rel
 }
@@ -236,6 +274,7 @@ fn reliability_row(
     (pa, ma): (&[f32], &[bool]),
     (pb, mb): (&[f32], &[bool]),
     (pc, mc): (&[f32], &[bool]),
+    limit: f32,
     out: &mut [f32],
 ) {
     let n = out.len();
@@ -254,7 +293,15 @@ fn reliability_row(
         let d1 = wrap(a0[i] - c) - wrap(c - c2[i]);
         let d2 = wrap(a2[i] - c) - wrap(c - c0[i]);
         let d = hd * hd + vd * vd + d1 * d1 + d2 * d2;
-        out[i] = if all { d } else { UNRELIABLE };
+        // A kink in any direction whose three pixels are valid, also next to the mask
+        // (where an occluding edge meets the silhouette).
+        let kink = (mb0[i] & mb2[i] & (hd.abs() > limit))
+            | (ma1[i] & mc1[i] & (vd.abs() > limit))
+            | (ma0[i] & mc2[i] & (d1.abs() > limit))
+            | (ma2[i] & mc0[i] & (d2.abs() > limit));
+        let kink = mb1[i] & kink;
+        let d = if all { d } else { UNRELIABLE };
+        out[i] = if kink { CUT } else { d };
     }
 }
 
@@ -459,8 +506,17 @@ pub fn unwrap_spatial(
     }
     // A NaN phase would poison the ordering: treat it as masked.
     let clean = usable(phase, mask, width, height, params.max_phase_step);
-    let mask = &clean[..];
-    let rel = reliability(phase, mask, width, height);
+    let cut = params.max_curvature < std::f32::consts::TAU;
+    let limit = if cut { params.max_curvature } else { f32::INFINITY };
+    let rel = reliability(phase, &clean, width, height, limit);
+    // The cut pixels leave the graph (see [`SpatialParams::max_curvature`]).
+    let kept;
+    let mask = if cut {
+        kept = clean.par_iter().zip(&rel).map(|(&m, &r)| m & (r != CUT)).collect::<Vec<bool>>();
+        &kept[..]
+    } else {
+        &clean[..]
+    };
 
     // Edges: id = 2 p (to the right) or 2 p + 1 (downwards), in raster order; rows in
     // parallel, each writing its own slice of the list. When the sort looks at no more
@@ -593,13 +649,67 @@ pub fn unwrap_spatial(
             }
         }
     }
+    if cut {
+        reattach(phase, &clean, mask, width, &mut label, &mut order, &mut sizes);
+    }
     Ok(Groups { width, height, order, label, sizes })
+}
+
+/// Grows the groups into the cut pixels (in `usable` but not in `kept`): in passes
+/// until nothing changes, a cut pixel whose grouped 4-neighbours all belong to one group
+/// and all put it at the same order (the one that brings its phase within pi of theirs)
+/// joins that group. A pixel touching two groups, or whose neighbours disagree, stays
+/// out, so cut pixels extend a group but never join two. Each pass decides from the
+/// state before it, so the result does not depend on the thread count.
+fn reattach(
+    phase: &[f32],
+    usable: &[bool],
+    kept: &[bool],
+    w: usize,
+    label: &mut [u32],
+    order: &mut [i32],
+    sizes: &mut [u32],
+) {
+    let n = phase.len();
+    let mut pending: Vec<usize> =
+        (0..n / w).into_par_iter().flat_map_iter(|j| (j * w..(j + 1) * w).filter(|&p| usable[p] & !kept[p])).collect();
+    loop {
+        let (lab, ord) = (&*label, &*order);
+        let decide = |p: usize| -> Option<(usize, u32, i32)> {
+            let i = p % w;
+            let neighbours =
+                [(i > 0).then(|| p - 1), (i + 1 < w).then_some(p + 1), p.checked_sub(w), (p + w < n).then_some(p + w)];
+            let mut pick: Option<(u32, i32)> = None;
+            for q in neighbours.into_iter().flatten() {
+                if lab[q] == NO_GROUP {
+                    continue;
+                }
+                let k = (lab[q], ord[q] + jump(phase[q], phase[p]));
+                match pick {
+                    None => pick = Some(k),
+                    Some(k0) if k0 == k => {}
+                    Some(_) => return None,
+                }
+            }
+            pick.map(|(g, k)| (p, g, k))
+        };
+        let found: Vec<(usize, u32, i32)> = pending.par_iter().filter_map(|&p| decide(p)).collect();
+        if found.is_empty() {
+            return;
+        }
+        for &(p, g, k) in &found {
+            label[p] = g;
+            order[p] = k;
+            sizes[g as usize] += 1;
+        }
+        pending.retain(|&p| label[p] == NO_GROUP);
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::f64::consts::PI;
+    use std::f64::consts::{PI, TAU};
 
     fn wrap64(x: f64) -> f64 {
         (x + PI).rem_euclid(2.0 * PI) - PI
@@ -715,14 +825,21 @@ mod tests {
             assert_eq!(a, b, "usable, row {j}");
             assert!(a.iter().any(|&x| x) && a.iter().any(|&x| !x));
         }
-        let rel = reliability(phase, mask, w, h);
-        for j in 1..h - 1 {
-            let (mut a, mut b) = (vec![0f32; w - 2], vec![0f32; w - 2]);
-            reliability_row(at(phase, mask, j - 1), at(phase, mask, j), at(phase, mask, j + 1), &mut a);
-            reliability_row_simd(at(phase, mask, j - 1), at(phase, mask, j), at(phase, mask, j + 1), &mut b);
-            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "reliability, row {j}");
-            assert!(a.iter().zip(&rel[j * w + 1..(j + 1) * w - 1]).all(|(x, y)| x.to_bits() == y.to_bits()));
+        // With a curvature limit that cuts some pixels, and without one.
+        let cut = reliability(phase, mask, w, h, 0.5);
+        assert!(cut.contains(&CUT) && cut.iter().any(|&r| r < UNRELIABLE));
+        for limit in [0.5, f32::INFINITY] {
+            let rel = reliability(phase, mask, w, h, limit);
+            for j in 1..h - 1 {
+                let (mut a, mut b) = (vec![0f32; w - 2], vec![0f32; w - 2]);
+                let rows = (at(phase, mask, j - 1), at(phase, mask, j), at(phase, mask, j + 1));
+                reliability_row(rows.0, rows.1, rows.2, limit, &mut a);
+                reliability_row_simd(rows.0, rows.1, rows.2, limit, &mut b);
+                assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "reliability, row {j}");
+                assert!(a.iter().zip(&rel[j * w + 1..(j + 1) * w - 1]).all(|(x, y)| x.to_bits() == y.to_bits()));
+            }
         }
+        let rel = reliability(phase, mask, w, h, f32::INFINITY);
         for packed in [true, false] {
             for j in 0..h {
                 let r = j * w..(j + 1) * w;
@@ -737,6 +854,77 @@ mod tests {
                 assert_eq!(a.out[..ka], b.out[..kb], "edges, row {j}");
             }
         }
+    }
+
+    /// A surface that ends behind another along a row, one period off: the phase is
+    /// continuous modulo 2 pi across the edge (the fringes line up) but its vertical
+    /// slope changes from 0 to 0.9 rad per row. Plain Herráez joins the two and gets
+    /// their relative order wrong by one; the curvature cut keeps them apart, and each
+    /// is unwrapped right up to its own constant.
+    #[test]
+    fn a_kink_where_the_fringes_line_up_across_an_occluding_edge_is_cut() {
+        let (w, h) = (60, 40);
+        let truth: Vec<f64> = (0..w * h)
+            .map(|p| {
+                let (i, j) = ((p % w) as f64, (p / w) as f64);
+                if j < 20.0 {
+                    0.5 * i
+                } else {
+                    0.5 * i + TAU + 0.9 * (j - 20.0)
+                }
+            })
+            .collect();
+        let phase: Vec<f32> = truth.iter().map(|&x| wrap64(x) as f32).collect();
+        // Background on either side, as around a face: the cut must reach the mask.
+        let mask: Vec<bool> = (0..w * h).map(|p| p % w != 0 && p % w != w - 1).collect();
+        let top = 5 * w + 7;
+        let bottom = 30 * w + 7;
+        let offset = |g: &Groups, p: usize| g.unwrapped(&phase)[p] as f64 - truth[p];
+        let plain = unwrap_spatial(
+            &phase,
+            &mask,
+            w,
+            h,
+            &SpatialParams { max_curvature: TAU as f32, ..SpatialParams::default() },
+        )
+        .unwrap();
+        assert_eq!(plain.sizes.len(), 1);
+        assert!(((offset(&plain, bottom) - offset(&plain, top)).abs() - TAU).abs() < 1e-3, "one period off");
+        let g = unwrap_spatial(&phase, &mask, w, h, &SpatialParams::default()).unwrap();
+        assert_eq!(g.sizes.len(), 2, "{:?}", g.sizes);
+        assert_ne!(g.label[top], g.label[bottom]);
+        for p in 0..w * h {
+            if g.label[p] != NO_GROUP {
+                let q = if g.label[p] == g.label[top] { top } else { bottom };
+                assert!((offset(&g, p) - offset(&g, q)).abs() < 1e-3, "pixel {p}");
+            }
+        }
+        // Only the row where the slope changes is cut (besides the masked columns), and
+        // its pixels touch both groups, so none is given back to either.
+        let cut = g.label.iter().filter(|&&l| l == NO_GROUP).count();
+        assert_eq!(cut, 2 * h + (w - 2), "cut pixels");
+    }
+
+    /// A one-pixel spike kinks the phase at the pixel and its eight neighbours; the
+    /// group grows back into all nine, at the right order: the neighbours in a first
+    /// pass, the spike (all of whose neighbours were cut) in a second.
+    #[test]
+    fn groups_grow_back_into_cut_pixels_next_to_one_group_only() {
+        let (w, h) = (40, 30);
+        let truth: Vec<f64> = (0..w * h).map(|p| 0.5 * (p % w) as f64 + 0.3 * (p / w) as f64).collect();
+        let spike = 15 * w + 20;
+        let phase: Vec<f32> =
+            truth.iter().enumerate().map(|(p, &x)| wrap64(x + if p == spike { 1.2 } else { 0.0 }) as f32).collect();
+        let mask = vec![true; w * h];
+        let g = unwrap_spatial(&phase, &mask, w, h, &SpatialParams::default()).unwrap();
+        let lost: Vec<usize> = (0..w * h).filter(|&p| g.label[p] == NO_GROUP).collect();
+        assert_eq!(g.sizes, vec![(w * h) as u32], "{lost:?}");
+        let u = g.unwrapped(&phase);
+        let c = u[0] as f64 - truth[0];
+        for p in (0..w * h).filter(|&p| p != spike) {
+            assert!((u[p] as f64 - truth[p] - c).abs() < 1e-3, "pixel {p}");
+        }
+        assert!((u[spike] as f64 - truth[spike] - c - 1.2).abs() < 1e-3, "the spike's own order");
     }
 
     #[test]

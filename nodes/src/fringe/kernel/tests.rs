@@ -512,3 +512,43 @@ fn the_row_by_row_temporal_decode_equals_the_whole_frame_definition() {
     assert_eq!(out.stats.pixels_rejected, resolved - expected.len());
     assert!(out.points == expected, "points differ from the definition");
 }
+
+/// The marker's group phase is read across the vertical arm's dark run; where the
+/// pixels on one side within reach have no group (a cut line of the unwrapper, or a
+/// dropped island, right beside the arm), it is extrapolated from the other side. With
+/// every pixel right of the arm taken out of the groups, the order is the same and the
+/// residual stays small.
+#[test]
+fn the_marker_phase_is_read_from_one_side_of_the_arm_when_the_other_has_no_group() {
+    let rig = Rig::default_synthetic();
+    let scene = Scene::new(sphere()).noisy();
+    let t = truth(&rig, &scene);
+    let ims = render(&rig, &scene, &t, 0, 3);
+    let cfg = DecodeConfig::default();
+    let dec = Decoder::new(&rig, &cfg).unwrap();
+    let m = dec.set_phase(&refs(&ims), 0, 0).unwrap();
+    let (w, h) = (rig.camera.width as usize, rig.camera.height as usize);
+    let g = spatial::unwrap_spatial(&m.phase, &m.mask, w, h, &cfg.spatial).unwrap();
+    let search = MarkerSearch::new(
+        &rig.camera,
+        &rig.projector,
+        rig.fringes[0].marker.as_ref().unwrap(),
+        rig.fringes[0].period,
+        &cfg.marker,
+    )
+    .unwrap();
+    let hit = search.find(&m, &cfg.marker).into_iter().next().expect("the cross is found");
+    let (label, order, residual) = search.group_order(&hit, &m, &g, &cfg.marker).expect("both sides");
+    assert!(residual.abs() < 0.3, "residual {residual}");
+    for side in [1.0, -1.0] {
+        let mut one = g.clone();
+        for p in 0..w * h {
+            if side * ((p % w) as f64 - hit.camera_uv[0]) > 0.0 {
+                one.label[p] = spatial::NO_GROUP;
+            }
+        }
+        let (l, k, r) = search.group_order(&hit, &m, &one, &cfg.marker).expect("one side");
+        assert_eq!((l, k), (label, order), "side {side}");
+        assert!(r.abs() < 0.3, "side {side}: residual {r} (both sides {residual})");
+    }
+}
