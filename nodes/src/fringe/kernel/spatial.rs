@@ -68,8 +68,8 @@ pub struct SpatialParams {
     /// behind (a neck below the jaw, an ear) to the face one period off. Where the
     /// fringe frequency changes there, the cut separates them: on acquire.toml's 60
     /// spatial frames, s3's ear and neck (2.4K points per frame over 1 mm before) and
-    /// s1's neck on frame 0; 0.5 let s3's through on some frames. Where the frequency
-    /// happens to match as well (s1's jaw on frames 1-19) there is no kink and the
+    /// s1's neck on frames 0 and 19; 0.5 let s3's through on some frames. Where the frequency
+    /// happens to match as well (s1's jaw on frames 1-18) there is no kink and the
     /// neck still joins. On the face, second differences are about 0.04 (median).
     ///
     /// After the merge the groups grow back into the cut pixels: a cut pixel whose
