@@ -509,14 +509,15 @@ pub fn unwrap_spatial(
     let cut = params.max_curvature < std::f32::consts::TAU;
     let limit = if cut { params.max_curvature } else { f32::INFINITY };
     let rel = reliability(phase, &clean, width, height, limit);
-    // The cut pixels leave the graph (see [`SpatialParams::max_curvature`]).
-    let kept;
-    let mask = if cut {
-        kept = clean.par_iter().zip(&rel).map(|(&m, &r)| m & (r != CUT)).collect::<Vec<bool>>();
-        &kept[..]
-    } else {
-        &clean[..]
-    };
+    // The cut pixels (only pixels of `clean` are ever cut) leave the graph; see
+    // [`SpatialParams::max_curvature`].
+    let cut_pixels: Vec<usize> =
+        if cut { rel.par_iter().enumerate().filter(|(_, &r)| r == CUT).map(|(p, _)| p).collect() } else { Vec::new() };
+    let mut kept = clean;
+    for &p in &cut_pixels {
+        kept[p] = false;
+    }
+    let mask = &kept[..];
 
     // Edges: id = 2 p (to the right) or 2 p + 1 (downwards), in raster order; rows in
     // parallel, each writing its own slice of the list. When the sort looks at no more
@@ -649,31 +650,25 @@ pub fn unwrap_spatial(
             }
         }
     }
-    if cut {
-        reattach(phase, &clean, mask, width, &mut label, &mut order, &mut sizes);
-    }
+    grow_into_cut(phase, cut_pixels, width, &mut label, &mut order, &mut sizes);
     Ok(Groups { width, height, order, label, sizes })
 }
 
-/// Grows the groups into the cut pixels (in `usable` but not in `kept`): in passes
-/// until nothing changes, a cut pixel whose grouped 4-neighbours all belong to one group
+/// Grows the groups into the cut pixels `pending`: in passes until nothing changes, a cut pixel whose grouped 4-neighbours all belong to one group
 /// and all put it at the same order (the one that brings its phase within pi of theirs)
 /// joins that group. A pixel touching two groups, or whose neighbours disagree, stays
 /// out, so cut pixels extend a group but never join two. Each pass decides from the
 /// state before it, so the result does not depend on the thread count.
-fn reattach(
+fn grow_into_cut(
     phase: &[f32],
-    usable: &[bool],
-    kept: &[bool],
+    mut pending: Vec<usize>,
     w: usize,
     label: &mut [u32],
     order: &mut [i32],
     sizes: &mut [u32],
 ) {
     let n = phase.len();
-    let mut pending: Vec<usize> =
-        (0..n / w).into_par_iter().flat_map_iter(|j| (j * w..(j + 1) * w).filter(|&p| usable[p] & !kept[p])).collect();
-    loop {
+    while !pending.is_empty() {
         let (lab, ord) = (&*label, &*order);
         let decide = |p: usize| -> Option<(usize, u32, i32)> {
             let i = p % w;

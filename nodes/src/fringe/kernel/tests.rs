@@ -9,6 +9,12 @@ fn refs(v: &[Vec<u16>]) -> Vec<&[u16]> {
     v.iter().map(|x| x.as_slice()).collect()
 }
 
+/// The first `count` camera images of the noisy sphere through `rig`.
+fn noisy_sphere_images(rig: &Rig, count: usize) -> Vec<Vec<u16>> {
+    let scene = Scene::new(sphere()).noisy();
+    render(rig, &scene, &truth(rig, &scene), 0, count)
+}
+
 fn sphere() -> Surface {
     Surface::Sphere { c: [0.0, 0.0, 820.0], r: 140.0 }
 }
@@ -60,9 +66,7 @@ fn spatial_with_marker_noise_free_sphere_is_exact() {
 #[test]
 fn spatial_with_marker_noisy_sphere_meets_paper_accuracy() {
     let rig = Rig::default_synthetic();
-    let scene = Scene::new(sphere()).noisy();
-    let t = truth(&rig, &scene);
-    let ims = render(&rig, &scene, &t, 0, 3);
+    let ims = noisy_sphere_images(&rig, 3);
     let dec = Decoder::new(&rig, &DecodeConfig::default()).unwrap();
     let out = dec.decode(&refs(&ims), 0).unwrap();
     let (rms, mx, n) = errors(&out.points, &sphere());
@@ -220,9 +224,7 @@ fn bad_and_empty_inputs() {
 #[test]
 fn output_is_identical_for_one_and_two_threads() {
     let rig = Rig::default_synthetic();
-    let scene = Scene::new(sphere()).noisy();
-    let t = truth(&rig, &scene);
-    let ims = render(&rig, &scene, &t, 0, 3);
+    let ims = noisy_sphere_images(&rig, 3);
     let dec = Decoder::new(&rig, &DecodeConfig::default()).unwrap();
     let run = |n: usize| {
         rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap().install(|| dec.decode(&refs(&ims), 0).unwrap())
@@ -231,8 +233,7 @@ fn output_is_identical_for_one_and_two_threads() {
     assert_eq!(run(1), run(3));
     // Temporal path (row-parallel order refinement).
     let rig2 = two_set_rig();
-    let t2 = truth(&rig2, &scene);
-    let ims2 = render(&rig2, &scene, &t2, 0, 6);
+    let ims2 = noisy_sphere_images(&rig2, 6);
     let cfg = DecodeConfig { unwrap: UnwrapMethod::Temporal, ..DecodeConfig::default() };
     let dec2 = Decoder::new(&rig2, &cfg).unwrap();
     let run2 = |n: usize| {
@@ -521,9 +522,7 @@ fn the_row_by_row_temporal_decode_equals_the_whole_frame_definition() {
 #[test]
 fn the_marker_phase_is_read_from_one_side_of_the_arm_when_the_other_has_no_group() {
     let rig = Rig::default_synthetic();
-    let scene = Scene::new(sphere()).noisy();
-    let t = truth(&rig, &scene);
-    let ims = render(&rig, &scene, &t, 0, 3);
+    let ims = noisy_sphere_images(&rig, 3);
     let cfg = DecodeConfig::default();
     let dec = Decoder::new(&rig, &cfg).unwrap();
     let m = dec.set_phase(&refs(&ims), 0, 0).unwrap();
