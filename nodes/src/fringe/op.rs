@@ -26,7 +26,7 @@ impl Op for FringeDecode {
          120 Hz). Colour from the texture image when `textures` is connected. No NaN or infinite coordinate leaves."
     }
     fn version(&self) -> u32 {
-        9
+        10
     }
     fn params(&self) -> Vec<ParamDecl> {
         let d = DecodeConfig::default();
@@ -35,6 +35,8 @@ impl Op for FringeDecode {
             ParamDecl::new("window", ParamTy::Choice(vec!["block", "sliding"]), "block", "block: P images per 3-D frame; sliding: every image with the P - 1 before it"),
             ParamDecl::new("min_modulation", ParamTy::Float { min: Some(0.0), max: Some(1.0) }, shortest(d.mask.min_modulation), "minimum fringe modulation B (fraction of full scale)"),
             ParamDecl::new("min_gamma", ParamTy::Float { min: Some(0.0), max: None }, shortest(d.mask.min_gamma), "minimum data modulation B / A"),
+            ParamDecl::new("max_gamma", ParamTy::Float { min: Some(0.0), max: None }, shortest(d.mask.max_gamma), "maximum data modulation B / A: a pattern that is never negative has B <= A, so a pixel above (plus a noise margin) changed under its steps (the head moved across it); raise it for a projector whose response is not linearised"),
+            ParamDecl::new("max_offset_change", ParamTy::Float { min: Some(0.0), max: None }, shortest(d.mask.max_offset_change), "temporal: mask pixels whose offset A in a set differs from the coarsest set's by more than this fraction of their mean (every set shows the same A, so the scene changed under the pixel between sets); >= 2 disables"),
             ParamDecl::new("min_offset", ParamTy::Float { min: Some(0.0), max: Some(1.0) }, shortest(d.mask.min_offset), "minimum offset A (fraction of full scale): background"),
             ParamDecl::new("saturation", ParamTy::Float { min: Some(0.0), max: Some(1.0) }, shortest(d.mask.saturation), "a pixel with any step at or above this fraction of full scale is saturated"),
             ParamDecl::new("max_phase_step", ParamTy::Float { min: Some(0.0), max: None }, shortest(d.spatial.max_phase_step), "spatial: mask pixels whose wrapped phase jumps more than this (rad) to a neighbour (grazing silhouettes); >= pi gives plain Herráez"),
@@ -91,6 +93,8 @@ impl Op for FringeDecode {
             mask: super::kernel::MaskParams {
                 min_modulation: p.f64("min_modulation")? as f32,
                 min_gamma: p.f64("min_gamma")? as f32,
+                max_gamma: p.f64("max_gamma")? as f32,
+                max_offset_change: p.f64("max_offset_change")? as f32,
                 min_offset: p.f64("min_offset")? as f32,
                 saturation: p.f64("saturation")? as f32,
             },

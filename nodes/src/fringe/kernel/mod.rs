@@ -439,10 +439,12 @@ impl Decoder {
             UnwrapMethod::Temporal => {
                 let maps: Vec<PhaseMap> =
                     self.by_period.iter().map(|&s| self.phase_of(images, first_image, s)).collect::<Result<_, _>>()?;
+                // Valid in every set, with offsets that agree with the coarsest set's.
                 let mut mask: Vec<bool> = maps[0].mask.clone();
+                let t = self.cfg.mask.max_offset_change;
                 for m in &maps[1..] {
-                    for (a, &b) in mask.iter_mut().zip(&m.mask) {
-                        *a &= b;
+                    for (((a, &b), &o), &c) in mask.iter_mut().zip(&m.mask).zip(&m.offset).zip(&maps[0].offset) {
+                        *a &= b & phase::offsets_agree(c, o, t);
                     }
                 }
                 stats.valid_pixels = mask.iter().filter(|&&b| b).count();

@@ -46,6 +46,25 @@ pub struct MaskParams {
     /// Minimum data modulation gamma = B / A. Default 0.15: rejects pixels where
     /// ambient or inter-reflection light swamps the fringe.
     pub min_gamma: f32,
+    /// Maximum data modulation gamma = B / A. A pattern `A + B cos(..)` never goes
+    /// negative, so B <= A, and with ambient light B / A < 1: a pixel above 1 has not
+    /// seen one surface point under one pattern model through its steps. In practice it
+    /// is a pixel the head moved across between steps (face in some, background or
+    /// another surface in others), and its phase is not a surface's. Default 1.1 (noise
+    /// margin over 1); a capture through a projector whose response is not linearised
+    /// can exceed 1 legitimately and needs a higher value. `f32::INFINITY` disables.
+    pub max_gamma: f32,
+    /// Largest relative difference `|A_s - A_c| / ((A_s + A_c) / 2)` between the offset
+    /// of a set and that of the coarsest set, where several sets decode one pixel
+    /// (temporal unwrapping). Every set shows the same offset A (SPEC §4, and a
+    /// projector's defocus, which lowers B of the fine sets, leaves the mean alone), so
+    /// a pixel whose offset changes between sets saw the scene change under it (motion
+    /// across an edge), and its coarse and fine phases are of different points.
+    /// Default 0.5, a change by a factor of 1.67, far below what a silhouette gives
+    /// (face against background: a factor of 10 or more). At 0.3 it also takes good
+    /// points where a moving jaw changes the shading (tests/graphs/track.toml, frame 0:
+    /// 6 chin-edge points, none more than 0.32 mm off). Anything >= 2 disables.
+    pub max_offset_change: f32,
     /// Minimum offset A (fraction of full scale); darker pixels are background.
     /// Default 0.01.
     pub min_offset: f32,
@@ -56,7 +75,14 @@ pub struct MaskParams {
 
 impl Default for MaskParams {
     fn default() -> Self {
-        MaskParams { min_modulation: 0.02, min_gamma: 0.15, min_offset: 0.01, saturation: 0.999 }
+        MaskParams {
+            min_modulation: 0.02,
+            min_gamma: 0.15,
+            max_gamma: 1.1,
+            max_offset_change: 0.5,
+            min_offset: 0.01,
+            saturation: 0.999,
+        }
     }
 }
 
@@ -65,6 +91,15 @@ impl MaskParams {
         let ok = |x: f32| x.is_finite() && x >= 0.0;
         if !(ok(self.min_modulation) && ok(self.min_gamma) && ok(self.min_offset)) {
             return Err(DecodeError::BadConfig("mask thresholds must be finite and non-negative".into()));
+        }
+        if self.max_gamma.is_nan() || self.max_gamma <= self.min_gamma {
+            return Err(DecodeError::BadConfig(format!(
+                "max_gamma ({}) must be above min_gamma ({})",
+                self.max_gamma, self.min_gamma
+            )));
+        }
+        if self.max_offset_change.is_nan() || self.max_offset_change < 0.0 {
+            return Err(DecodeError::BadConfig("max_offset_change must be non-negative".into()));
         }
         if !(self.saturation.is_finite() && self.saturation > 0.0) {
             return Err(DecodeError::BadConfig(
@@ -150,6 +185,7 @@ pub struct PhaseKernel {
     min_offset: f32,
     min_modulation: f32,
     min_gamma: f32,
+    max_gamma: f32,
 }
 
 simd_dispatch! {
@@ -186,6 +222,7 @@ impl PhaseKernel {
             min_offset: params.min_offset,
             min_modulation: params.min_modulation,
             min_gamma: params.min_gamma,
+            max_gamma: params.max_gamma,
         }
     }
 
@@ -261,7 +298,8 @@ impl PhaseKernel {
                     && max[i] < self.sat
                     && a >= self.min_offset
                     && b >= self.min_modulation
-                    && b >= self.min_gamma * a;
+                    && b >= self.min_gamma * a
+                    && b <= self.max_gamma * a;
                 of[i] = if finite[i] { a } else { 0.0 };
                 md[i] = if finite[i] { b } else { 0.0 };
                 let phi = atan2(-s[i], c[i]);
@@ -310,6 +348,15 @@ pub fn atan2(y: f32, x: f32) -> f32 {
     } else {
         r
     }
+}
+
+/// Whether the offset `a` of a set agrees with the offset `coarse` of the coarsest set
+/// of the same pixel within `max_change` ([`MaskParams::max_offset_change`]): their
+/// difference at most `max_change` times their mean. Branch-free; false when either is
+/// NaN.
+#[inline(always)]
+pub fn offsets_agree(coarse: f32, a: f32, max_change: f32) -> bool {
+    (a - coarse).abs() <= max_change * 0.5 * (a + coarse)
 }
 
 /// Checks a raster length (re-exported helper for the other kernels).
@@ -460,6 +507,57 @@ mod tests {
         let m = wrapped_phase(&refs, w, h, fs, &MaskParams::default()).unwrap();
         assert_eq!(m.mask, vec![true, false, false, false]);
         assert!(m.phase.iter().all(|x| x.is_finite()));
+    }
+
+    #[test]
+    fn a_pixel_dark_in_one_step_has_gamma_at_least_one_and_is_masked() {
+        // Steps 0 and 1 see a surface at full contrast (B = A, no ambient: gamma exactly
+        // 1, the most a static pixel can have), step 2 the background (0). With
+        // I0, I1 >= 0 the 3-step fit gives gamma = 2 |I0 + I1 e^(i 2 pi/3)| / (I0 + I1)
+        // = 2 sqrt(I0^2 + I1^2 - I0 I1) / (I0 + I1), in [1, 2], 1 only where I0 = I1.
+        let n = 360;
+        let fs = 4095.0f32;
+        let (mut still, mut mixed) = (vec![vec![0f32; n]; 3], vec![vec![0f32; n]; 3]);
+        for p in 0..n {
+            let phi = 2.0 * PI * p as f64 / n as f64;
+            for k in 0..3 {
+                let v = 0.45 * (1.0 + (phi + 2.0 * PI * k as f64 / 3.0).cos());
+                still[k][p] = (v * fs as f64) as f32;
+                mixed[k][p] = if k == 2 { 0.0 } else { (v * fs as f64) as f32 };
+            }
+        }
+        let params = MaskParams { min_modulation: 0.0, min_offset: 0.0, ..MaskParams::default() };
+        let map = |ims: &[Vec<f32>]| {
+            let refs: Vec<&[f32]> = ims.iter().map(|v| v.as_slice()).collect();
+            wrapped_phase(&refs, n, 1, fs, &params).unwrap()
+        };
+        let (s, m) = (map(&still), map(&mixed));
+        assert!(s.mask.iter().all(|&v| v), "a static pixel at gamma 1 is kept");
+        let mut kept = 0;
+        for (p, (&i0, &i1)) in mixed[0].iter().zip(&mixed[1]).enumerate() {
+            let (i0, i1) = (i0 as f64, i1 as f64);
+            if i0 + i1 <= 0.0 {
+                continue;
+            }
+            let want = 2.0 * (i0 * i0 + i1 * i1 - i0 * i1).sqrt() / (i0 + i1);
+            assert!((m.gamma(p) as f64 - want).abs() < 1e-4 && want >= 1.0 - 1e-9, "p {p}: {} vs {want}", m.gamma(p));
+            assert_eq!(m.mask[p], m.gamma(p) <= 1.1, "p {p}");
+            kept += m.mask[p] as usize;
+        }
+        // Kept only near I0 = I1: gamma <= 1.1 holds on about 20 % of the phase circle.
+        assert!(kept * 4 < n, "{kept} of {n} mixed pixels kept");
+    }
+
+    #[test]
+    fn max_gamma_must_lie_above_min_gamma() {
+        let p = MaskParams { max_gamma: 0.1, ..MaskParams::default() };
+        let e = wrapped_phase(&[&[0u16][..]; 3], 1, 1, 4095.0, &p).unwrap_err();
+        assert!(e.to_string().contains("max_gamma"), "{e}");
+        let p = MaskParams { max_offset_change: -1.0, ..MaskParams::default() };
+        assert!(wrapped_phase(&[&[0u16][..]; 3], 1, 1, 4095.0, &p)
+            .unwrap_err()
+            .to_string()
+            .contains("max_offset_change"));
     }
 
     #[test]

@@ -16,7 +16,7 @@
 use rayon::prelude::*;
 use std::f64::consts::TAU;
 
-use super::phase::Sample;
+use super::phase::{offsets_agree, Sample};
 use super::temporal;
 use super::triangulate::Triangulator;
 use super::{DecodeStats, Decoder, Points};
@@ -69,6 +69,8 @@ struct RowCtx<'a> {
     /// Period ratio of each step of the hierarchy (coarser over finer).
     ratios: &'a [f64],
     tolerance: f64,
+    /// [`MaskParams::max_offset_change`](super::phase::MaskParams::max_offset_change).
+    max_offset_change: f32,
     lim: Limits,
     tri: &'a Triangulator,
 }
@@ -125,6 +127,7 @@ pub(super) fn decode_temporal<T: Sample>(
         cut,
         ratios: &ratios,
         tolerance: d.cfg.temporal.tolerance,
+        max_offset_change: d.cfg.mask.max_offset_change,
         lim: d.limits(period(ns - 1)),
         tri: &d.tri,
     };
@@ -182,12 +185,14 @@ simd_dispatch! {
 #[inline(always)]
 fn row_points_any(ctx: &RowCtx, j: usize, buf: &mut RowBuf) -> [usize; 3] {
     let w = ctx.w;
-    let RowBuf { ph, md, mk, order, ok, keep, xyz, .. } = buf;
-    // Valid in every set; the coarsest set's order.
+    let RowBuf { ph, of, md, mk, order, ok, keep, xyz, .. } = buf;
+    // Valid in every set, with offsets that agree with the coarsest set's; the coarsest
+    // set's order.
     ok.copy_from_slice(&mk[..w]);
     for si in 1..ctx.ns {
-        for (o, &m) in ok.iter_mut().zip(&mk[si * w..(si + 1) * w]) {
-            *o &= m;
+        let (m, a) = (&mk[si * w..(si + 1) * w], &of[si * w..(si + 1) * w]);
+        for (((o, &m), &a), &c) in ok.iter_mut().zip(m).zip(a).zip(&of[..w]) {
+            *o &= m & offsets_agree(c, a, ctx.max_offset_change);
         }
     }
     let valid = ok.iter().filter(|&&o| o).count();

@@ -551,3 +551,60 @@ fn the_marker_phase_is_read_from_one_side_of_the_arm_when_the_other_has_no_group
         assert!(r.abs() < 0.3, "side {side}: residual {r} (both sides {residual})");
     }
 }
+
+/// The first `count` images of the noisy sphere moving sideways (+x) by `step` mm per
+/// camera image, image `i` rendered at its own instant, and the sphere at image `mid`.
+fn moving_sphere_images(rig: &Rig, count: usize, step: f64, mid: usize) -> (Vec<Vec<u16>>, Surface) {
+    let at = |i: usize| Surface::Sphere { c: [step * (i as f64 - mid as f64), 0.0, 820.0], r: 140.0 };
+    let ims = (0..count)
+        .map(|i| {
+            let scene = Scene::new(at(i)).noisy();
+            render(rig, &scene, &truth(rig, &scene), i, 1).pop().unwrap()
+        })
+        .collect();
+    (ims, at(mid))
+}
+
+/// Points over 1 mm from `s`.
+fn over_1mm(points: &Points, s: &Surface) -> usize {
+    (0..points.len())
+        .filter(|&i| s.distance([points.x[i] as f64, points.y[i] as f64, points.z[i] as f64]) > 1.0)
+        .count()
+}
+
+#[test]
+fn pixels_the_moving_rim_crosses_between_steps_are_masked() {
+    // A head turning fast: 0.5 mm per image (60 mm/s at 120 images/s). Rim pixels see
+    // the sphere in some steps and the background in others; their fitted phase is no
+    // surface's. The mask's max_gamma (one set) and max_offset_change (between sets)
+    // take them out, at a small cost in points.
+    let off = MaskParams { max_gamma: 1e9, max_offset_change: 1e9, ..MaskParams::default() };
+    for (rig, unwrap, count) in
+        [(Rig::default_synthetic(), UnwrapMethod::Spatial, 3), (two_set_rig(), UnwrapMethod::Temporal, 6)]
+    {
+        let (ims, s) = moving_sphere_images(&rig, count, 0.5, (count - 1) / 2);
+        let run = |mask: &MaskParams| {
+            let cfg = DecodeConfig { unwrap, mask: mask.clone(), ..DecodeConfig::default() };
+            Decoder::new(&rig, &cfg).unwrap().decode(&refs(&ims), 0).unwrap().points
+        };
+        let (with, without) = (run(&MaskParams::default()), run(&off));
+        let (bad_with, bad_without) = (over_1mm(&with, &s), over_1mm(&without, &s));
+        eprintln!(
+            "{unwrap:?}: over 1 mm {bad_with} of {} with the tests, {bad_without} of {} without",
+            with.len(),
+            without.len()
+        );
+        assert!(bad_without >= 20, "{unwrap:?}: the scene should have mixed rim pixels ({bad_without})");
+        assert!(bad_with * 10 <= bad_without, "{unwrap:?}: {bad_with} vs {bad_without}");
+        assert!(with.len() as f64 >= 0.99 * without.len() as f64, "{} vs {}", with.len(), without.len());
+        if unwrap == UnwrapMethod::Temporal {
+            // Between sets the offset test does the work here; max_gamma alone leaves more.
+            let gamma_only = over_1mm(&run(&MaskParams { max_offset_change: 1e9, ..MaskParams::default() }), &s);
+            let offset_only = over_1mm(&run(&MaskParams { max_gamma: 1e9, ..MaskParams::default() }), &s);
+            eprintln!(
+                "temporal: over 1 mm with max_gamma alone {gamma_only}, with max_offset_change alone {offset_only}"
+            );
+            assert!(bad_with <= offset_only && bad_with * 4 < gamma_only, "{bad_with} {gamma_only} {offset_only}");
+        }
+    }
+}
