@@ -26,7 +26,7 @@ impl Op for FringeDecode {
          120 Hz). Colour from the texture image when `textures` is connected. No NaN or infinite coordinate leaves."
     }
     fn version(&self) -> u32 {
-        10
+        11
     }
     fn params(&self) -> Vec<ParamDecl> {
         let d = DecodeConfig::default();
@@ -75,7 +75,7 @@ impl Op for FringeDecode {
             PortDecl::new(
                 "points",
                 "points",
-                "3-D points; extra columns `image` (the window's middle camera image) and, with textures, r, g, b",
+                "3-D points; extra columns `image` (the points' instant: the middle camera image of the fringe set they are triangulated from, the finest set when temporal) and, with textures, r, g, b",
             ),
             PortDecl::new("stats", "table", "per 3-D frame: valid pixels, groups (marker, prior, dropped), points; the accepted cross marker's camera position, contrast, phase residual (rad) and whether it was found from a neighbouring frame's cross (marker_hint), null when none"),
         ]
@@ -163,6 +163,7 @@ impl Op for FringeDecode {
                 let pts = &d.points;
                 let mut keep = despeckle_mask(pts, w, h, despeckle);
                 speckle_filter(pts, w, h, despeckle, p.usize("speckle_px")?, &mut keep);
+                let instant = dec.instant_image(s);
                 let tex = textures.as_ref().and_then(|t| t.get(&subject)).and_then(|t| t.get(s / per_block));
                 for (k, _) in keep.iter().enumerate().filter(|(_, kept)| **kept) {
                     cols.subject.push(subject.clone());
@@ -173,7 +174,7 @@ impl Op for FringeDecode {
                     cols.y.push(pts.y[k]);
                     cols.z.push(pts.z[k]);
                     cols.q.push(pts.quality[k]);
-                    cols.image.push((s + (per_block - 1) / 2) as u32);
+                    cols.image.push(instant as u32);
                     if let Some(t) = tex {
                         let idx = 3 * (pts.v[k] as usize * t.width as usize + pts.u[k] as usize);
                         cols.rgb.push([t.data[idx], t.data[idx + 1], t.data[idx + 2]]);

@@ -68,13 +68,14 @@ impl Op for SynthCapture {
          camera image at its own instant (image i at t = i / camera_fps, so motion within a pattern block is real), \
          showing pattern i mod P; image = albedo x (pattern^gamma + ambient), shadowed and background pixels without \
          fringe; shot noise (full well) and read noise; quantised to the calibration's bit depth. A colour texture per \
-         3-D frame (block of P images) and landmarks.csv-style clicked feature points on image 0 with Gaussian click \
+         3-D frame (block of P images), taken with the middle image of the finest fringe set (the instant of the \
+         decoded depth; the block's middle for a single set), and landmarks.csv-style clicked feature points on image 0 with Gaussian click \
          noise. Ground truth per camera image (`frame` = image index): mesh, weights, pose; identities; the feature \
          points' ICT vertices. The default rig is 512 x 512, 25 degree triangulation, about 260 x 244 mm at 700 mm, \
          one 3-step set of period 24 with a cross marker (see docs/capture.md)."
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = subject_params();
@@ -144,6 +145,7 @@ impl Op for SynthCapture {
         } else {
             (0..n_sub * blocks).map(|_| None).collect()
         };
+        let tex_at = texture_position(&rig);
         let done = std::sync::atomic::AtomicUsize::new(0);
         // One task per 3-D frame (pattern block) of any subject, each with its own reused
         // geometry buffer; the truth tables are built alongside. Every output value
@@ -165,8 +167,9 @@ impl Op for SynthCapture {
                         let (set, step) = rig.pattern_of_image(i);
                         let key = ((si as u64) << 32) | i as u64;
                         renderer.shade_to(gb, set, step, &model, key, out).map_err(|e| OpError::new(e.to_string()))?;
-                        // The texture of a 3-D frame is taken at its block's middle image.
-                        if j == (per_block - 1) / 2 {
+                        // The texture of a 3-D frame is taken with the middle image of
+                        // its finest set, the instant of the decoded depth.
+                        if j == tex_at {
                             if let Some(t) = tex.as_deref_mut() {
                                 renderer.texture_to(gb, &model, t).map_err(|e| OpError::new(e.to_string()))?;
                             }
@@ -217,6 +220,17 @@ impl Op for SynthCapture {
     }
 }
 
+/// Where in a pattern block the colour texture is taken: the middle step (the lower
+/// middle for an even count) of the finest set (the first of equal periods), whose
+/// phase gives the decoded depth, so that colour and depth of a 3-D frame share one
+/// instant; for a single set, the block's middle image.
+pub fn texture_position(rig: &Rig) -> usize {
+    let finest =
+        (0..rig.fringes.len()).fold(0, |b, s| if rig.fringes[s].period < rig.fringes[b].period { s } else { b });
+    let start: usize = rig.fringes[..finest].iter().map(|f| f.steps as usize).sum();
+    start + (rig.fringes.get(finest).map_or(1, |f| f.steps as usize).max(1) - 1) / 2
+}
+
 /// The default synthetic rig with the graph's `calibration` overrides applied.
 pub fn rig_from(p: &faceflow_engine::Params) -> Result<Rig, OpError> {
     let base = write_calibration(&Rig::default_synthetic());
@@ -237,4 +251,23 @@ pub fn rig_from(p: &faceflow_engine::Params) -> Result<Rig, OpError> {
     }
     let text = toml::to_string(&doc).map_err(|e| OpError::new(format!("calibration: {e}")))?;
     parse_calibration(&text, std::path::Path::new("parameter `calibration`")).map_err(|e| OpError::new(e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::texture_position;
+    use crate::rig::{FringeSet, Rig};
+
+    #[test]
+    fn the_texture_is_taken_with_the_middle_step_of_the_finest_set() {
+        let set = |period: f64, steps: u32| FringeSet { period, steps, marker: None };
+        let mut rig = Rig::default_synthetic();
+        assert_eq!(texture_position(&rig), 1, "one 3-step set: the block's middle");
+        rig.fringes = vec![set(24.0, 3), set(1200.0, 3)];
+        assert_eq!(texture_position(&rig), 1, "fine set first: its images 0-2");
+        rig.fringes = vec![set(1200.0, 3), set(96.0, 4), set(24.0, 5)];
+        assert_eq!(texture_position(&rig), 9, "fine set last: its images 7-11");
+        rig.fringes = vec![set(96.0, 4)];
+        assert_eq!(texture_position(&rig), 1, "4 steps: the lower middle");
+    }
 }

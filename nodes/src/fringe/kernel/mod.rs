@@ -364,6 +364,31 @@ impl Decoder {
         self.rig.patterns_per_block()
     }
 
+    /// The fringe set whose phase the points are triangulated from: the spatial set, or
+    /// the finest set of a temporal decode (the coarser sets only pick its order).
+    pub fn triangulated_set(&self) -> usize {
+        match self.cfg.unwrap {
+            UnwrapMethod::Spatial => self.spatial_set,
+            UnwrapMethod::Temporal => *self.by_period.last().expect("at least one set"),
+        }
+    }
+
+    /// The instant of the points of the window starting at capture image `first_image`,
+    /// as a camera image: the middle of the images of the [triangulated
+    /// set](Self::triangulated_set) in that window (the lower middle for an even step
+    /// count). Their depth is that set's phase, so a moving surface is measured there,
+    /// not at the middle of the whole window: with two 3-step sets, fine set first,
+    /// the block's images 0-2 give the depth and its middle is image 1, where the
+    /// window's middle is image 2 (8.3 ms later at 120 images/s).
+    pub fn instant_image(&self, first_image: usize) -> usize {
+        let p = self.patterns();
+        let set = self.triangulated_set();
+        let mut at: Vec<usize> =
+            (first_image..first_image + p).filter(|&i| self.rig.pattern_of_image(i).0 == set).collect();
+        at.sort_unstable();
+        at[(at.len() - 1) / 2]
+    }
+
     /// N-step analysis of set `s` of a window starting at image `first_image`.
     pub fn set_phase<T: Sample>(&self, images: &[&[T]], first_image: usize, s: usize) -> Result<PhaseMap, DecodeError> {
         self.check(images)?;
@@ -484,11 +509,7 @@ impl Decoder {
                 (fine, order, mask)
             }
         };
-        let set = if self.cfg.unwrap == UnwrapMethod::Spatial {
-            self.spatial_set
-        } else {
-            *self.by_period.last().expect("at least one set")
-        };
+        let set = self.triangulated_set();
         let points = self.triangulate_all(&fine, &order, &valid, self.rig.fringes[set].period, &mut stats);
         Ok(Decoded { points, stats })
     }

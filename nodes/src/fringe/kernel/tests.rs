@@ -552,17 +552,59 @@ fn the_marker_phase_is_read_from_one_side_of_the_arm_when_the_other_has_no_group
     }
 }
 
-/// The first `count` images of the noisy sphere moving sideways (+x) by `step` mm per
-/// camera image, image `i` rendered at its own instant, and the sphere at image `mid`.
-fn moving_sphere_images(rig: &Rig, count: usize, step: f64, mid: usize) -> (Vec<Vec<u16>>, Surface) {
-    let at = |i: usize| Surface::Sphere { c: [step * (i as f64 - mid as f64), 0.0, 820.0], r: 140.0 };
-    let ims = (0..count)
+/// The noisy sphere moving by `step` mm per camera image, centred at (0, 0, 820) at
+/// image `mid`.
+fn moving_sphere(step: [f64; 3], mid: usize) -> impl Fn(usize) -> Surface {
+    move |i: usize| {
+        let t = i as f64 - mid as f64;
+        Surface::Sphere { c: [step[0] * t, step[1] * t, 820.0 + step[2] * t], r: 140.0 }
+    }
+}
+
+/// The first `count` images of a scene whose surface at image `i` is `at(i)`, each
+/// image rendered at its own instant.
+fn moving_images(rig: &Rig, count: usize, at: &dyn Fn(usize) -> Surface) -> Vec<Vec<u16>> {
+    (0..count)
         .map(|i| {
             let scene = Scene::new(at(i)).noisy();
             render(rig, &scene, &truth(rig, &scene), i, 1).pop().unwrap()
         })
-        .collect();
-    (ims, at(mid))
+        .collect()
+}
+
+/// The first `count` images of the noisy sphere moving sideways (+x) by `step` mm per
+/// camera image, and the sphere at image `mid`.
+fn moving_sphere_images(rig: &Rig, count: usize, step: f64, mid: usize) -> (Vec<Vec<u16>>, Surface) {
+    let at = moving_sphere([step, 0.0, 0.0], mid);
+    (moving_images(rig, count, &at), at(mid))
+}
+
+#[test]
+fn the_points_instant_is_the_middle_of_the_set_they_are_triangulated_from() {
+    // Which image the points stand for, for block and sliding windows.
+    let two = two_set_rig();
+    let mut coarse_first = two_set_rig();
+    coarse_first.fringes.reverse();
+    let temporal = DecodeConfig { unwrap: UnwrapMethod::Temporal, ..DecodeConfig::default() };
+    let instant = |rig: &Rig, cfg: &DecodeConfig, s: usize| Decoder::new(rig, cfg).unwrap().instant_image(s);
+    assert_eq!(instant(&Rig::default_synthetic(), &DecodeConfig::default(), 30), 31);
+    assert_eq!(instant(&two, &temporal, 0), 1, "fine set first: its images 0-2");
+    assert_eq!(instant(&two, &temporal, 12), 13);
+    assert_eq!(instant(&coarse_first, &temporal, 6), 10, "fine set last: its images 9-11");
+    // A sliding window from image 1 holds the fine set's steps 1, 2 at images 1, 2 and
+    // step 0 at image 6.
+    assert_eq!(instant(&two, &temporal, 1), 2);
+
+    // A sphere receding at 1 mm per image (120 mm/s): the decoded depth is the fine
+    // set's, so the points lie on the sphere of image 1, not of the window's middle
+    // (image 2), and not of the coarse set's (image 4).
+    let at = moving_sphere([0.0, 0.0, 1.0], 0);
+    let ims = moving_images(&two, 6, &at);
+    let out = Decoder::new(&two, &temporal).unwrap().decode(&refs(&ims), 0).unwrap();
+    let rms_at = |i: usize| errors(&out.points, &at(i)).0;
+    let (r1, r2) = (rms_at(1), rms_at(2));
+    eprintln!("rms against the sphere at image 0..5: {:?}", (0..6).map(rms_at).collect::<Vec<_>>());
+    assert!(r1 < 0.6 * r2 && r1 < rms_at(0) && r1 < rms_at(4), "image 1 {r1}, image 2 {r2}");
 }
 
 /// Points over 1 mm from `s`.
