@@ -300,6 +300,7 @@ pub fn initial_params(params: &Params) -> Result<(LiftParams, InitialFitParams, 
     ip.icp.max_iterations = params.usize("icp_iterations")?;
     ip.icp.trim_fraction = params.f64("icp_trim")?;
     ip.landmark_outlier_mm = params.f64("landmark_outlier_mm")?;
+    ip.fit.tangential_weight = params.f64("tangential_weight")?;
     Ok((lift, ip, exclude))
 }
 
@@ -401,7 +402,7 @@ impl Op for FitInitial {
          model, in the camera frame."
     }
     fn version(&self) -> u32 {
-        5
+        6
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![
@@ -447,6 +448,17 @@ impl Op for FitInitial {
                 ParamTy::Float { min: Some(0.1), max: Some(1.0) },
                 0.9,
                 "fraction of the closest ICP matches kept per iteration",
+            ),
+            ParamDecl::new(
+                "tangential_weight",
+                ParamTy::Float { min: Some(0.0), max: None },
+                0.003,
+                "weight (1/mm^2) of a penalty on the part of each matched surface sample's displacement from the \
+                 rigidly aligned model that lies along the scan (tau sum_s |(I - n n^T) u_s|^2 / n): the distance \
+                 data and the bending energy leave sliding along the surface free, and without it 6 points less \
+                 at the chin's edge moved 1,823 of 7,342 vertices more than 5 mm (tests/graphs/track.toml); \
+                 0.003 keeps them within 1.1 mm; 0.01 and up cost issue 5's accuracy (fit.toml p99 1.11 mm); \
+                 0 turns it off",
             ),
         ];
         p.extend(ffd_param_decls(3, 10));

@@ -221,6 +221,14 @@ pub struct FitParams {
     /// without `initial` (the model as given is the prior: a tracker's start).
     /// Default 0 (off).
     pub temporal_weight: f64,
+    /// Weight `tau` (1/mm^2) of `tau * sum_s m_s |(I - n_s n_s^T) u_s|^2 / n`:
+    /// the part of each matched surface sample's displacement `u_s` (from the
+    /// model as given) that lies along the scan (`n_s` the scan normal at its
+    /// match, `m_s` its multiplicity). The distance data see motion along the
+    /// normals only, and bending energy is blind to sliding that keeps the
+    /// lattice smooth; this term holds the surface where the data leave it
+    /// free without resisting its motion along the normals. Default 0 (off).
+    pub tangential_weight: f64,
 }
 
 impl Default for FitParams {
@@ -246,6 +254,7 @@ impl Default for FitParams {
             solver: SolverParams::default(),
             initial: None,
             temporal_weight: 0.0,
+            tangential_weight: 0.0,
         }
     }
 }
@@ -269,6 +278,9 @@ impl FitParams {
     fn validate(&self) -> Result<(), RegisterError> {
         let bad = |s: String| Err(RegisterError::BadParameter(s));
         self.solver.validate().map_err(RegisterError::BadParameter)?;
+        if !(self.tangential_weight.is_finite() && self.tangential_weight >= 0.0) {
+            return bad(format!("tangential_weight must be >= 0, got {}", self.tangential_weight));
+        }
         if !(self.temporal_weight.is_finite() && self.temporal_weight >= 0.0) {
             return bad(format!("temporal_weight must be >= 0, got {}", self.temporal_weight));
         }
@@ -1094,11 +1106,16 @@ fn energy(
     params: &FitParams,
 ) -> (f64, f64) {
     let cap = params.loss.rho(params.max_distance);
+    let tau = params.tangential_weight;
     let mut data = 0.0;
     let mut rejected = 0.0;
-    for ((e, m), &w) in evals.iter().zip(mask.iter()).zip(sys.mult.iter()) {
+    for (i, ((e, m), &w)) in evals.iter().zip(mask.iter()).zip(sys.mult.iter()).enumerate() {
         if m.usable {
             data += w * params.loss.rho(e.r.clamp(-params.max_distance, params.max_distance));
+            if tau > 0.0 {
+                let t = tangential(&m.normal, &crate::register::kernel::ffd::apply_weights(&sys.weights[i], d));
+                data += w * tau * t.norm_squared();
+            }
         } else {
             rejected += w;
         }
@@ -1106,6 +1123,11 @@ fn energy(
     let n = sys.total_mult;
     let fixed = cap * rejected / n;
     (data / n + fixed + bending(sys, lattice, d), fixed)
+}
+
+/// The part of displacement `u` along the plane with normal `n`: `(I - n n^T) u`.
+fn tangential(n: &Vector3<f64>, u: &Vector3<f64>) -> Vector3<f64> {
+    u - n * n.dot(u)
 }
 
 /// Scaled bending energy over the active cells.
@@ -1181,7 +1203,7 @@ fn assemble(
                     let e = &evals[s];
                     let om = params.loss.irls_weight(e.r) * inv_n * sys.mult[s];
                     let n = e.normal;
-                    let c = [
+                    let mut c = [
                         om * n[0] * n[0],
                         om * n[1] * n[0],
                         om * n[1] * n[1],
@@ -1189,6 +1211,25 @@ fn assemble(
                         om * n[2] * n[1],
                         om * n[2] * n[2],
                     ];
+                    // The tangential term: tau (I - n n^T) in the same six entries,
+                    // its (half) gradient tau w (I - n n^T) u below.
+                    let ta = params.tangential_weight * inv_n * sys.mult[s];
+                    let tg = if ta > 0.0 {
+                        let p = [
+                            1.0 - n[0] * n[0],
+                            -n[1] * n[0],
+                            1.0 - n[1] * n[1],
+                            -n[2] * n[0],
+                            -n[2] * n[1],
+                            1.0 - n[2] * n[2],
+                        ];
+                        for k in 0..6 {
+                            c[k] += ta * p[k];
+                        }
+                        ta * tangential(&n, &crate::register::kernel::ffd::apply_weights(&sys.weights[s], d))
+                    } else {
+                        Vector3::zeros()
+                    };
                     let w = &sys.weights[s].w;
                     let orr = om * e.r;
                     let ucol = u.column_mut(i);
@@ -1203,9 +1244,9 @@ fn assemble(
                     }
                     for l in 0..64 {
                         let wl = orr * w[l];
-                        gl[3 * l] += wl * n[0];
-                        gl[3 * l + 1] += wl * n[1];
-                        gl[3 * l + 2] += wl * n[2];
+                        gl[3 * l] += wl * n[0] + w[l] * tg[0];
+                        gl[3 * l + 1] += wl * n[1] + w[l] * tg[1];
+                        gl[3 * l + 2] += wl * n[2] + w[l] * tg[2];
                     }
                 }
                 let prod = &cm * u.transpose();

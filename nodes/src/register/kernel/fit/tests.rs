@@ -136,7 +136,14 @@ fn plane_setup() -> (Lattice, Vec<Sample>, ScanDistance, FitParams) {
 #[test]
 fn gradient_matches_finite_differences_of_the_energy() {
     let (lat, samples, sd, params) = plane_setup();
-    let sys = build_level(&lat, &samples, &[], params.smoothness, usize::MAX).unwrap();
+    gradient_check(&lat, &samples, &sd, &params);
+    // With the tangential term (exact here: the scan is a plane, so its normal does
+    // not depend on the displacement).
+    gradient_check(&lat, &samples, &sd, &FitParams { tangential_weight: 0.7, ..params.clone() });
+}
+
+fn gradient_check(lat: &Lattice, samples: &[Sample], sd: &ScanDistance, params: &FitParams) {
+    let sys = build_level(lat, samples, &[], params.smoothness, usize::MAX).unwrap();
     let mut rng = Rng(9);
     let mut d = vec![0.0; lat.num_params()];
     for &n in &sys.active_nodes {
@@ -144,11 +151,11 @@ fn gradient_matches_finite_differences_of_the_energy() {
             d[n as usize * 3 + c] = 0.3 * (rng.uniform() - 0.5);
         }
     }
-    let ev = evaluate(&sys, &samples, &d, &sd, &params);
-    let (_, g) = assemble(&sys, &lat, &ev, &d, &params);
+    let ev = evaluate(&sys, samples, &d, sd, params);
+    let (_, g) = assemble(&sys, lat, &ev, &d, params);
     let e_at = |dd: &[f64]| {
-        let ev = evaluate(&sys, &samples, dd, &sd, &params);
-        energy(&sys, &lat, &ev, &ev, dd, &params).0
+        let ev = evaluate(&sys, samples, dd, sd, params);
+        energy(&sys, lat, &ev, &ev, dd, params).0
     };
     let h = 1e-5;
     for a in [0usize, 7, sys.active_nodes.len() / 2, sys.active_nodes.len() - 1] {
