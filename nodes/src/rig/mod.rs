@@ -280,6 +280,18 @@ impl Rig {
         self.fringes.iter().map(|s| s.steps as usize).sum()
     }
 
+    /// Position of set `s`'s first step in a pattern block (the steps of the sets
+    /// before it).
+    pub fn set_start(&self, s: usize) -> usize {
+        self.fringes[..s].iter().map(|f| f.steps as usize).sum()
+    }
+
+    /// The set of the shortest period (the last of equal ones), whose phase a
+    /// temporal decode triangulates; `None` without sets.
+    pub fn finest_set(&self) -> Option<usize> {
+        (0..self.fringes.len()).reduce(|b, s| if self.fringes[s].period <= self.fringes[b].period { s } else { b })
+    }
+
     /// (set index, step index) of camera image number i: pattern (i mod P), ordered
     /// set by set, step by step. A rig without patterns returns (0, 0).
     pub fn pattern_of_image(&self, i: usize) -> (usize, u32) {

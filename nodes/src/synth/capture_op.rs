@@ -221,14 +221,11 @@ impl Op for SynthCapture {
 }
 
 /// Where in a pattern block the colour texture is taken: the middle step (the lower
-/// middle for an even count) of the finest set (the first of equal periods), whose
-/// phase gives the decoded depth, so that colour and depth of a 3-D frame share one
-/// instant; for a single set, the block's middle image.
+/// middle for an even count) of the finest set ([`Rig::finest_set`]), whose phase
+/// gives the decoded depth, so that colour and depth of a 3-D frame share one instant;
+/// for a single set, the block's middle image.
 pub fn texture_position(rig: &Rig) -> usize {
-    let finest =
-        (0..rig.fringes.len()).fold(0, |b, s| if rig.fringes[s].period < rig.fringes[b].period { s } else { b });
-    let start: usize = rig.fringes[..finest].iter().map(|f| f.steps as usize).sum();
-    start + (rig.fringes.get(finest).map_or(1, |f| f.steps as usize).max(1) - 1) / 2
+    rig.finest_set().map_or(0, |s| rig.set_start(s) + (rig.fringes[s].steps as usize).saturating_sub(1) / 2)
 }
 
 /// The default synthetic rig with the graph's `calibration` overrides applied.

@@ -285,12 +285,7 @@ impl Decoder {
             ));
         }
         let tri = Triangulator::new(rig)?;
-        let mut set_start = Vec::new();
-        let mut acc = 0;
-        for s in &rig.fringes {
-            set_start.push(acc);
-            acc += s.steps as usize;
-        }
+        let set_start = (0..rig.fringes.len()).map(|s| rig.set_start(s)).collect();
         let search = rig
             .fringes
             .iter()
@@ -383,9 +378,9 @@ impl Decoder {
     pub fn instant_image(&self, first_image: usize) -> usize {
         let p = self.patterns();
         let set = self.triangulated_set();
-        let mut at: Vec<usize> =
+        // The window's images of that set, in increasing order.
+        let at: Vec<usize> =
             (first_image..first_image + p).filter(|&i| self.rig.pattern_of_image(i).0 == set).collect();
-        at.sort_unstable();
         at[(at.len() - 1) / 2]
     }
 
@@ -466,11 +461,8 @@ impl Decoder {
                     self.by_period.iter().map(|&s| self.phase_of(images, first_image, s)).collect::<Result<_, _>>()?;
                 // Valid in every set, with offsets that agree with the coarsest set's.
                 let mut mask: Vec<bool> = maps[0].mask.clone();
-                let t = self.cfg.mask.max_offset_change;
                 for m in &maps[1..] {
-                    for (((a, &b), &o), &c) in mask.iter_mut().zip(&m.mask).zip(&m.offset).zip(&maps[0].offset) {
-                        *a &= b & phase::offsets_agree(c, o, t);
-                    }
+                    phase::and_valid(&mut mask, &m.mask, &m.offset, &maps[0].offset, self.cfg.mask.max_offset_change);
                 }
                 stats.valid_pixels = mask.iter().filter(|&&b| b).count();
                 let c = self.by_period[0];

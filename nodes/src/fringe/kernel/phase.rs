@@ -359,6 +359,17 @@ pub fn offsets_agree(coarse: f32, a: f32, max_change: f32) -> bool {
     (a - coarse).abs() <= max_change * 0.5 * (a + coarse)
 }
 
+/// Combines the validity of a further set into `valid` (the coarsest set's mask so
+/// far), pixel by pixel: valid in that set too (`mask`), with its offset `offset`
+/// agreeing with the coarsest set's `coarse_offset` ([`offsets_agree`]). Both temporal
+/// paths use it; branch-free.
+#[inline(always)]
+pub fn and_valid(valid: &mut [bool], mask: &[bool], offset: &[f32], coarse_offset: &[f32], max_change: f32) {
+    for (((v, &m), &a), &c) in valid.iter_mut().zip(mask).zip(offset).zip(coarse_offset) {
+        *v &= m & offsets_agree(c, a, max_change);
+    }
+}
+
 /// Checks a raster length (re-exported helper for the other kernels).
 pub(crate) fn check_raster(what: &'static str, len: usize, width: usize, height: usize) -> Result<(), DecodeError> {
     check_len(what, len, width, height)

@@ -16,7 +16,7 @@
 use rayon::prelude::*;
 use std::f64::consts::TAU;
 
-use super::phase::{offsets_agree, Sample};
+use super::phase::{and_valid, Sample};
 use super::temporal;
 use super::triangulate::Triangulator;
 use super::{DecodeStats, Decoder, Points};
@@ -190,10 +190,8 @@ fn row_points_any(ctx: &RowCtx, j: usize, buf: &mut RowBuf) -> [usize; 3] {
     // set's order.
     ok.copy_from_slice(&mk[..w]);
     for si in 1..ctx.ns {
-        let (m, a) = (&mk[si * w..(si + 1) * w], &of[si * w..(si + 1) * w]);
-        for (((o, &m), &a), &c) in ok.iter_mut().zip(m).zip(a).zip(&of[..w]) {
-            *o &= m & offsets_agree(c, a, ctx.max_offset_change);
-        }
+        let r = si * w..(si + 1) * w;
+        and_valid(ok, &mk[r.clone()], &of[r], &of[..w], ctx.max_offset_change);
     }
     let valid = ok.iter().filter(|&&o| o).count();
     for (o, &x) in order.iter_mut().zip(&ph[..w]) {

@@ -1074,6 +1074,8 @@ struct Eval {
     normal: Vector3<f64>,
     /// Deformed sample position.
     pos: Vector3<f64>,
+    /// The sample's displacement by the lattice (`pos` minus its rest position).
+    u: Vector3<f64>,
 }
 
 fn evaluate(sys: &LevelSystem, samples: &[Sample], d: &[f64], scan: &ScanDistance, params: &FitParams) -> Vec<Eval> {
@@ -1082,11 +1084,12 @@ fn evaluate(sys: &LevelSystem, samples: &[Sample], d: &[f64], scan: &ScanDistanc
         .zip(sys.weights.par_iter())
         .map(|(&k, w)| {
             let s = &samples[k as usize];
-            let y = s.pos + crate::register::kernel::ffd::apply_weights(w, d);
+            let u = crate::register::kernel::ffd::apply_weights(w, d);
+            let y = s.pos + u;
             let m = scan.query(&y);
             let r = m.signed - s.value;
             let usable = (!params.reject_rim || m.usable()) && r.abs() <= params.max_distance;
-            Eval { r, usable, normal: m.normal, pos: y }
+            Eval { r, usable, normal: m.normal, pos: y, u }
         })
         .collect()
 }
@@ -1109,12 +1112,11 @@ fn energy(
     let tau = params.tangential_weight;
     let mut data = 0.0;
     let mut rejected = 0.0;
-    for (i, ((e, m), &w)) in evals.iter().zip(mask.iter()).zip(sys.mult.iter()).enumerate() {
+    for ((e, m), &w) in evals.iter().zip(mask.iter()).zip(sys.mult.iter()) {
         if m.usable {
             data += w * params.loss.rho(e.r.clamp(-params.max_distance, params.max_distance));
             if tau > 0.0 {
-                let t = tangential(&m.normal, &crate::register::kernel::ffd::apply_weights(&sys.weights[i], d));
-                data += w * tau * t.norm_squared();
+                data += w * tau * tangential(&m.normal, &e.u).norm_squared();
             }
         } else {
             rejected += w;
@@ -1226,7 +1228,7 @@ fn assemble(
                         for k in 0..6 {
                             c[k] += ta * p[k];
                         }
-                        ta * tangential(&n, &crate::register::kernel::ffd::apply_weights(&sys.weights[s], d))
+                        ta * tangential(&n, &e.u)
                     } else {
                         Vector3::zeros()
                     };
