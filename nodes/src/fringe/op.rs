@@ -26,7 +26,7 @@ impl Op for FringeDecode {
          120 Hz). Colour from the texture image when `textures` is connected. No NaN or infinite coordinate leaves."
     }
     fn version(&self) -> u32 {
-        11
+        12
     }
     fn params(&self) -> Vec<ParamDecl> {
         let d = DecodeConfig::default();
@@ -55,6 +55,12 @@ impl Op for FringeDecode {
                 ParamTy::Float { min: Some(0.0), max: None },
                 2.0,
                 "drop a point whose depth differs by more than this from the median depth of the decoded points in its 5 x 5 pixel neighbourhood (isolated wrong-order or wrong-column pixels); 0 keeps every point",
+            ),
+            ParamDecl::new(
+                "edge_jump_mm",
+                ParamTy::Float { min: Some(0.0), max: None },
+                10.0,
+                "then drop every point that has a 4-neighbour more than this nearer the camera: the occluded side of an occluding edge (the neck under the chin), where a pixel mixes the two surfaces and the near one's projector shadow and decodes a depth that is neither's (1-4 mm off the truth on the synthetic temporal capture, next to steps of 30-50 mm; the median test keeps them when the median of their 5 x 5 neighbourhood is their own depth). All such points measured were on the occluded side; the near side's edge is good and is kept (fit.initial leans on it). A surface seen by the camera steps this much between pixels only beyond 87 degrees from the view direction (10 mm at 0.5 mm per pixel). 0 keeps them",
             ),
             ParamDecl::new(
                 "speckle_px",
@@ -162,6 +168,7 @@ impl Op for FringeDecode {
             for (f, (d, &s)) in decoded.iter().zip(&starts).enumerate() {
                 let pts = &d.points;
                 let mut keep = despeckle_mask(pts, w, h, despeckle);
+                drop_occluding_edges(pts, w, h, p.f64("edge_jump_mm")?, &mut keep);
                 speckle_filter(pts, w, h, despeckle, p.usize("speckle_px")?, &mut keep);
                 let instant = dec.instant_image(s);
                 let tex = textures.as_ref().and_then(|t| t.get(&subject)).and_then(|t| t.get(s / per_block));
@@ -198,6 +205,15 @@ impl Op for FringeDecode {
     }
 }
 
+/// The points' depths on the camera raster (NaN where no point).
+fn depth_raster(pts: &super::kernel::Points, w: usize, h: usize) -> Vec<f32> {
+    let mut depth = vec![f32::NAN; w * h];
+    for k in 0..pts.u.len() {
+        depth[pts.v[k] as usize * w + pts.u[k] as usize] = pts.z[k];
+    }
+    depth
+}
+
 /// Points to keep: depth within `tol` of the median depth of the decoded points in the
 /// 5 x 5 neighbourhood (at least 5 of them). A pure function of the points, so the
 /// result does not depend on the thread count.
@@ -206,10 +222,7 @@ pub fn despeckle_mask(pts: &super::kernel::Points, w: usize, h: usize, tol: f64)
     if tol <= 0.0 {
         return vec![true; n];
     }
-    let mut depth = vec![f32::NAN; w * h];
-    for k in 0..n {
-        depth[pts.v[k] as usize * w + pts.u[k] as usize] = pts.z[k];
-    }
+    let depth = depth_raster(pts, w, h);
     (0..n)
         .into_par_iter()
         .map(|k| {
@@ -238,6 +251,31 @@ pub fn despeckle_mask(pts: &super::kernel::Points, w: usize, h: usize, tol: f64)
             (pts.z[k] as f64 - med).abs() <= tol
         })
         .collect()
+}
+
+/// Drops every point with a 4-neighbour more than `jump` mm nearer the camera: the
+/// occluded side of an occluding edge, where the pixel mixes the two surfaces (and the
+/// projector's shadow of the near one). Judged on all decoded points, whatever `keep`
+/// says; 0 drops nothing.
+pub fn drop_occluding_edges(pts: &super::kernel::Points, w: usize, h: usize, jump: f64, keep: &mut [bool]) {
+    if jump <= 0.0 {
+        return;
+    }
+    let depth = depth_raster(pts, w, h);
+    let jump = jump as f32;
+    keep.par_iter_mut().enumerate().for_each(|(k, kept)| {
+        let (u, v) = (pts.u[k] as usize, pts.v[k] as usize);
+        let z = pts.z[k];
+        // A neighbour nearer the camera by more than `jump` (NaN compares false).
+        let step = |x: usize, y: usize| z - depth[y * w + x] > jump;
+        let edge = (u > 0 && step(u - 1, v))
+            || (u + 1 < w && step(u + 1, v))
+            || (v > 0 && step(u, v - 1))
+            || (v + 1 < h && step(u, v + 1));
+        if edge {
+            *kept = false;
+        }
+    });
 }
 
 /// Drops connected patches of kept points smaller than `min_size` (4-connectivity,
@@ -412,6 +450,16 @@ mod tests {
         assert_eq!(marker_hints(&[None, None], 5), vec![]);
     }
 
+    /// Appends the point of pixel (u, v) at depth z (x, y: the pixel's coordinates).
+    fn push_point(p: &mut Points, u: u16, v: u16, z: f32) {
+        p.u.push(u);
+        p.v.push(v);
+        p.x.push(u as f32);
+        p.y.push(v as f32);
+        p.z.push(z);
+        p.quality.push(0.3);
+    }
+
     /// A tilted plane of points on a 40 x 40 grid with an island of 30 wrong-depth
     /// points and 3 single wrong pixels.
     fn scene() -> (Points, Vec<bool>) {
@@ -428,12 +476,7 @@ mod tests {
                 if single {
                     z -= 9.0;
                 }
-                p.u.push(u);
-                p.v.push(v);
-                p.x.push(u as f32);
-                p.y.push(v as f32);
-                p.z.push(z);
-                p.quality.push(0.3);
+                push_point(&mut p, u, v, z);
                 wrong.push(island || single);
             }
         }
@@ -452,6 +495,40 @@ mod tests {
             if !wrong[k] {
                 assert!(keep[k], "good pixel {k} dropped");
             }
+        }
+    }
+
+    #[test]
+    fn the_occluded_side_of_an_edge_is_dropped_and_steep_slopes_stay() {
+        // A 40 x 40 grid: columns 0..20 a foreground slope that steps 10 mm per pixel
+        // (87 degrees from the view direction), columns 20..40 a background 60 mm
+        // behind its last column; the first background column holds mixed pixels 3 mm
+        // in front of it, which the 2 mm median test keeps (the median of their 5 x 5
+        // neighbourhood is their own depth).
+        let mut p = Points::default();
+        for v in 0..40u16 {
+            for u in 0..40u16 {
+                let z = match u {
+                    0..20 => 600.0 + 10.0 * u as f32,
+                    20 => 847.0,
+                    _ => 850.0,
+                } + 0.1 * v as f32;
+                push_point(&mut p, u, v, z);
+            }
+        }
+        let median = despeckle_mask(&p, 40, 40, 2.0);
+        assert!((0..p.u.len()).filter(|&k| p.u[k] == 20).all(|k| median[k]), "the median test keeps the mixed pixels");
+        let mut keep = median.clone();
+        drop_occluding_edges(&p, 40, 40, 20.0, &mut keep);
+        for k in 0..p.u.len() {
+            // Column 20 lies 57 mm behind column 19; column 19, the near side, stays.
+            assert_eq!(keep[k], median[k] && p.u[k] != 20, "pixel ({}, {})", p.u[k], p.v[k]);
+        }
+        // 0 turns it off; a jump larger than the step keeps everything.
+        for jump in [0.0, 60.0] {
+            let mut all = vec![true; p.u.len()];
+            drop_occluding_edges(&p, 40, 40, jump, &mut all);
+            assert!(all.iter().all(|k| *k), "jump {jump}");
         }
     }
 
