@@ -8,6 +8,13 @@
 //! tracker's correspondence slid, not only whether it stayed on the surface. The surface
 //! distance (tracked vertex to the closest truth point of the same instant) is reported
 //! beside it.
+//!
+//! The drift of a frame includes the vertex's distance from its anchor at the first
+//! frame: the error of the registration the tracker started from. The drift change
+//! removes it: the first frame's offset from the anchor, written in the anchor
+//! triangle's orthonormal frame, is carried by that triangle's frame to every later
+//! frame and added to the anchored point, so a vertex that keeps its offset on the
+//! deforming surface has none (and every vertex has none at the first frame).
 
 use rayon::prelude::*;
 
@@ -23,6 +30,9 @@ pub struct Anchor {
     pub bary: [f64; 3],
     /// Distance from the vertex to that point at the first frame (mm).
     pub distance: f64,
+    /// The vertex minus that point at the first frame, in the triangle's frame
+    /// ([`triangle_frame`]: along its first edge, across it, along its normal).
+    pub offset: [f64; 3],
     /// Whether the vertex counts: its anchor lies on a truth triangle of the face region
     /// that faces the camera.
     pub evaluated: bool,
@@ -35,6 +45,31 @@ impl Anchor {
         let w = self.bary;
         [0, 1, 2].map(|c| w[0] * t[0][c] + w[1] * t[1][c] + w[2] * t[2][c])
     }
+
+    /// The anchored point plus the first frame's offset carried by the triangle's frame
+    /// on `truth`: where the vertex would be had it kept its offset on the surface.
+    pub fn carried(&self, truth: &[[f64; 3]], faces: &[[u32; 3]]) -> [f64; 3] {
+        let q = self.point(truth, faces);
+        let [a, b, c] = faces[self.triangle as usize].map(|k| truth[k as usize]);
+        let f = triangle_frame(a, b, c);
+        let o = self.offset;
+        [0, 1, 2].map(|k| q[k] + o[0] * f[0][k] + o[1] * f[1][k] + o[2] * f[2][k])
+    }
+}
+
+/// Orthonormal frame of triangle (a, b, c): the unit first edge, the unit vector across
+/// it in the triangle's plane, and the unit normal ((b - a) x (c - a) direction). A
+/// degenerate triangle gets the camera axes (its offset is then carried unrotated).
+pub fn triangle_frame(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> [[f64; 3]; 3] {
+    let e = sub(b, a);
+    let n = cross(e, sub(c, a));
+    let (le, ln) = (norm(e), norm(n));
+    if le < 1e-12 || ln < 1e-12 * le * le {
+        return [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    }
+    let e1 = e.map(|x| x / le);
+    let n = n.map(|x| x / ln);
+    [e1, cross(n, e1), n]
 }
 
 /// Parameters of [`anchor`].
@@ -118,7 +153,15 @@ pub fn anchor_on(
         .map(|&p| {
             let (ti, q, d2) = bvh.closest_on_face(p);
             let [a, b, c] = faces[ti].map(|i| truth[i as usize]);
-            Anchor { triangle: ti as u32, bary: barycentric(q, a, b, c), distance: d2.sqrt(), evaluated: facing[ti] }
+            let f = triangle_frame(a, b, c);
+            let d = sub(p, q);
+            Anchor {
+                triangle: ti as u32,
+                bary: barycentric(q, a, b, c),
+                distance: d2.sqrt(),
+                offset: f.map(|axis| dot(d, axis)),
+                evaluated: facing[ti],
+            }
         })
         .collect())
 }
@@ -170,6 +213,10 @@ pub struct FrameErrors {
     pub surface_mean: f64,
     pub surface_p95: f64,
     pub surface_p99: f64,
+    /// Drift change (see the module doc): mean, 95th percentile, max.
+    pub change_mean: f64,
+    pub change_p95: f64,
+    pub change_max: f64,
 }
 
 /// The `q`-quantile (0..1) of a sorted slice by the nearest-rank rule (0 when empty).
@@ -213,21 +260,24 @@ pub fn frame_errors_with(
         None => MeshBvh::new(truth, faces)?,
     };
     let idx: Vec<usize> = (0..tracked.len()).filter(|&i| anchors[i].evaluated).collect();
-    let pairs: Vec<(f64, f64)> = idx
+    let errs: Vec<(f64, f64, f64)> = idx
         .par_iter()
         .map(|&i| {
             let q = anchors[i].point(truth, faces);
             let p = tracked[i];
             let drift = norm(sub(p, q));
+            let change = norm(sub(p, anchors[i].carried(truth, faces)));
             // The anchored point lies on the truth surface, so the drift bounds the
             // surface distance.
-            (drift, bvh.distance_within(p, drift))
+            (drift, bvh.distance_within(p, drift), change)
         })
         .collect();
-    let mut drift: Vec<f64> = pairs.iter().map(|p| p.0).collect();
-    let mut surf: Vec<f64> = pairs.iter().map(|p| p.1).collect();
-    drift.sort_by(f64::total_cmp);
-    surf.sort_by(f64::total_cmp);
+    let sorted = |g: fn(&(f64, f64, f64)) -> f64| {
+        let mut v: Vec<f64> = errs.iter().map(g).collect();
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let (drift, surf, change) = (sorted(|e| e.0), sorted(|e| e.1), sorted(|e| e.2));
     let mean = |v: &[f64]| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
     Ok(FrameErrors {
         vertices: idx.len(),
@@ -237,6 +287,9 @@ pub fn frame_errors_with(
         surface_mean: mean(&surf),
         surface_p95: quantile(&surf, 0.95),
         surface_p99: quantile(&surf, 0.99),
+        change_mean: mean(&change),
+        change_p95: quantile(&change, 0.95),
+        change_max: change.last().copied().unwrap_or(0.0),
     })
 }
 
@@ -296,6 +349,43 @@ mod tests {
         let e = frame_errors(&slide, &truth1, &faces, &anchors).unwrap();
         assert!(e.surface_max_is_zero(), "{e:?}");
         assert!((e.drift_mean - 0.5).abs() < 1e-9 && (e.drift_max - 0.5).abs() < 1e-9, "{e:?}");
+    }
+
+    #[test]
+    fn the_drift_change_removes_the_first_frames_offset_and_keeps_what_moved() {
+        let (truth0, faces) = grid(21, 5.0, 600.0);
+        // Vertices 2 mm in front of the truth (an offset the registration left): their
+        // first-frame drift is that offset, their change 0.
+        let tracked0: Vec<[f64; 3]> = truth0
+            .iter()
+            .step_by(3)
+            .filter(|p| p[0].abs() < 40.0 && p[1].abs() < 40.0)
+            .map(|p| [p[0] + 0.7, p[1] - 0.3, p[2] - 2.0])
+            .collect();
+        let anchors = anchor(&tracked0, &truth0, &faces, &AnchorParams::default()).unwrap();
+        let e0 = frame_errors(&tracked0, &truth0, &faces, &anchors).unwrap();
+        assert!((e0.drift_mean - 2.0).abs() < 1e-9 && e0.change_max < 1e-9, "{e0:?}");
+        // Head motion: 10 degrees about a tilted axis and 20 mm; the tracker keeps every
+        // vertex's offset on the moving surface. The drift stays 2 mm, the change is 0.
+        let (ax, th) = ([0.3f64, 0.9, 0.3], 10f64.to_radians());
+        let l = norm(ax);
+        let k = ax.map(|x| x / l);
+        let rot = |p: [f64; 3]| {
+            let (c, s) = (th.cos(), th.sin());
+            let kxp = cross(k, p);
+            let kp = dot(k, p);
+            [0, 1, 2].map(|i| p[i] * c + kxp[i] * s + k[i] * kp * (1.0 - c) + [20.0, -5.0, 8.0][i])
+        };
+        let truth1: Vec<[f64; 3]> = truth0.iter().map(|&p| rot(p)).collect();
+        let follow: Vec<[f64; 3]> = tracked0.iter().map(|&p| rot(p)).collect();
+        let e = frame_errors(&follow, &truth1, &faces, &anchors).unwrap();
+        assert!((e.drift_max - 2.0).abs() < 1e-9 && (e.drift_mean - 2.0).abs() < 1e-9, "{e:?}");
+        assert!(e.change_max < 1e-9, "{e:?}");
+        // The same motion plus a 0.5 mm slide of every vertex: the change is the slide.
+        let d = sub(rot([0.5, 0.0, 0.0]), rot([0.0, 0.0, 0.0]));
+        let slid: Vec<[f64; 3]> = follow.iter().map(|p| [p[0] + d[0], p[1] + d[1], p[2] + d[2]]).collect();
+        let e = frame_errors(&slid, &truth1, &faces, &anchors).unwrap();
+        assert!((e.change_mean - 0.5).abs() < 1e-9 && (e.change_max - 0.5).abs() < 1e-9, "{e:?}");
     }
 
     #[test]

@@ -42,12 +42,15 @@ impl Op for EvalTracking {
         "Tracked meshes against the truth (issue 6): every tracked vertex of the first frame is anchored to its closest \
          point on the truth mesh of that instant (a truth triangle and barycentric coordinates); at each frame the drift \
          is the distance from the tracked vertex to its anchor on the deformed truth, and the surface distance the \
-         distance to the closest truth point. Only vertices anchored on a camera-facing triangle of the face region \
-         count. The truth instant of a tracked frame is its `image` column (the camera image in the middle of the \
-         decoding window, as fit.initial and track.* carry it) when present, else the same frame number of the truth."
+         distance to the closest truth point. The drift change (columns drift_change_*) removes the registration \
+         error the tracking started from: the first frame's offset of each vertex from its anchor, written in the anchor \
+         triangle's frame, is carried by that frame and added to the anchor, so only what changed since the first frame \
+         counts (0 at the first frame). Only vertices anchored on a camera-facing triangle of the face region \
+         count. The truth instant of a tracked frame is its `image` column (the instant of \
+         its depth: fringe.decode's `image`, which fit.initial and track.* carry) when present, else the same frame number of the truth."
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn params(&self) -> Vec<ParamDecl> {
         vec![
@@ -166,6 +169,9 @@ impl Op for EvalTracking {
                 ("surface_p95_mm", col(&|r| r.surface_p95)),
                 ("surface_p99_mm", col(&|r| r.surface_p99)),
                 ("unobserved", io::u32s(rows.iter().map(|r| r.3))),
+                ("drift_change_mean_mm", col(&|r| r.change_mean)),
+                ("drift_change_p95_mm", col(&|r| r.change_p95)),
+                ("drift_change_max_mm", col(&|r| r.change_max)),
             ]),
         )]))
     }
