@@ -57,6 +57,12 @@ impl Op for FringeDecode {
                 "drop a point whose depth differs by more than this from the median depth of the decoded points in its 5 x 5 pixel neighbourhood (isolated wrong-order or wrong-column pixels); 0 keeps every point",
             ),
             ParamDecl::new(
+                "plane_mm",
+                ParamTy::Float { min: Some(0.0), max: None },
+                0.0,
+                "with it above 0, also drop a point farther than this from the least-squares plane through its 5 x 5 neighbours that lie within despeckle_mm of their median (at least 6 of them; with fewer, no test): over 5 x 5 pixels (2.5 mm) a face is flat to 0.01 mm, and the median test keeps a point up to despeckle_mm off a tilted patch (low-modulation pixels next to a hole, 1.1-1.2 mm off the truth on the spatial capture). At 1.5 it takes the last outliers (paper.toml: temporal, 3 x 150 frames, 3 -> 0 points over 1 mm, max 0.87 mm; spatial s2 and s3, 20 frames each, 1 -> 0) for 4-23 points per frame of ~100K at steep edges. Off by default: fit.initial's p99 on tests/graphs/fit.toml goes 0.970 -> 1.027 mm at 1.5 (1.038 at 2.0, 0.970 at 3.0), over its 1 mm target; that p99 moves this much for a handful of points (see README). 0 turns it off",
+            ),
+            ParamDecl::new(
                 "edge_jump_mm",
                 ParamTy::Float { min: Some(0.0), max: None },
                 10.0,
@@ -167,7 +173,7 @@ impl Op for FringeDecode {
             let (w, h) = (rig.camera.width as usize, rig.camera.height as usize);
             for (f, (d, &s)) in decoded.iter().zip(&starts).enumerate() {
                 let pts = &d.points;
-                let mut keep = despeckle_mask(pts, w, h, despeckle);
+                let mut keep = despeckle_mask(pts, w, h, despeckle, p.f64("plane_mm")?);
                 drop_occluding_edges(pts, w, h, p.f64("edge_jump_mm")?, &mut keep);
                 speckle_filter(pts, w, h, despeckle, p.usize("speckle_px")?, &mut keep);
                 let instant = dec.instant_image(s);
@@ -215,9 +221,10 @@ fn depth_raster(pts: &super::kernel::Points, w: usize, h: usize) -> Vec<f32> {
 }
 
 /// Points to keep: depth within `tol` of the median depth of the decoded points in the
-/// 5 x 5 neighbourhood (at least 5 of them). A pure function of the points, so the
+/// 5 x 5 neighbourhood (at least 5 of them) and, when `plane_tol` > 0, within
+/// `plane_tol` of the plane through the neighbours in that band ([`plane_residual`]). A pure function of the points, so the
 /// result does not depend on the thread count.
-pub fn despeckle_mask(pts: &super::kernel::Points, w: usize, h: usize, tol: f64) -> Vec<bool> {
+pub fn despeckle_mask(pts: &super::kernel::Points, w: usize, h: usize, tol: f64, plane_tol: f64) -> Vec<bool> {
     let n = pts.u.len();
     if tol <= 0.0 {
         return vec![true; n];
@@ -227,7 +234,9 @@ pub fn despeckle_mask(pts: &super::kernel::Points, w: usize, h: usize, tol: f64)
         .into_par_iter()
         .map(|k| {
             let (u, v) = (pts.u[k] as i64, pts.v[k] as i64);
-            let mut nb = [0f32; 25];
+            // Depths relative to the point's own, with their pixel offsets.
+            let z0 = pts.z[k] as f64;
+            let mut nb = [(0f64, 0f64, 0f64); 25];
             let mut m = 0;
             for dv in -2..=2i64 {
                 for du in -2..=2i64 {
@@ -237,7 +246,7 @@ pub fn despeckle_mask(pts: &super::kernel::Points, w: usize, h: usize, tol: f64)
                     }
                     let z = depth[y as usize * w + x as usize];
                     if z.is_finite() {
-                        nb[m] = z;
+                        nb[m] = (z as f64 - z0, du as f64, dv as f64);
                         m += 1;
                     }
                 }
@@ -245,12 +254,46 @@ pub fn despeckle_mask(pts: &super::kernel::Points, w: usize, h: usize, tol: f64)
             if m < 5 {
                 return false;
             }
-            let s = &mut nb[..m];
-            s.sort_by(f32::total_cmp);
-            let med = s[m / 2] as f64;
-            (pts.z[k] as f64 - med).abs() <= tol
+            let mut sorted: [f64; 25] = [0.0; 25];
+            for (s, n) in sorted.iter_mut().zip(&nb[..m]) {
+                *s = n.0;
+            }
+            let s = &mut sorted[..m];
+            s.sort_by(f64::total_cmp);
+            let med = s[m / 2];
+            if med.abs() > tol {
+                return false;
+            }
+            plane_tol <= 0.0 || plane_residual(&nb[..m], med, tol).is_none_or(|r| r <= plane_tol)
         })
         .collect()
+}
+
+/// Distance (mm) of the point from the least-squares plane `z = c0 + c1 du + c2 dv`
+/// through the neighbours `(z - z_point, du, dv)` within `band` of the median `med`,
+/// the point itself left out; `None` with fewer than 6 of them or when they do not
+/// span a plane.
+fn plane_residual(nb: &[(f64, f64, f64)], med: f64, band: f64) -> Option<f64> {
+    let mut a = nalgebra::Matrix3::<f64>::zeros();
+    let mut b = nalgebra::Vector3::<f64>::zeros();
+    let mut n = 0;
+    for &(z, du, dv) in nb {
+        if (du, dv) == (0.0, 0.0) || (z - med).abs() > band {
+            continue;
+        }
+        let r = nalgebra::Vector3::new(1.0, du, dv);
+        a += r * r.transpose();
+        b += r * z;
+        n += 1;
+    }
+    if n < 6 {
+        return None;
+    }
+    // A well-posed plane has a Gram matrix far from singular (offsets are whole pixels).
+    if a.determinant().abs() < 1e-6 {
+        return None;
+    }
+    a.lu().solve(&b).map(|c| c[0].abs())
 }
 
 /// Drops every point with a 4-neighbour more than `jump` mm nearer the camera: the
@@ -486,7 +529,7 @@ mod tests {
     #[test]
     fn the_median_filter_drops_single_wrong_pixels_and_keeps_a_slope() {
         let (p, wrong) = scene();
-        let keep = despeckle_mask(&p, 40, 40, 1.0);
+        let keep = despeckle_mask(&p, 40, 40, 1.0, 0.0);
         for k in 0..keep.len() {
             let island = wrong[k] && p.z[k] > 710.0 + 0.4 * p.u[k] as f32;
             if wrong[k] && !island {
@@ -516,7 +559,7 @@ mod tests {
                 push_point(&mut p, u, v, z);
             }
         }
-        let median = despeckle_mask(&p, 40, 40, 2.0);
+        let median = despeckle_mask(&p, 40, 40, 2.0, 0.0);
         assert!((0..p.u.len()).filter(|&k| p.u[k] == 20).all(|k| median[k]), "the median test keeps the mixed pixels");
         let mut keep = median.clone();
         drop_occluding_edges(&p, 40, 40, 20.0, &mut keep);
@@ -530,6 +573,34 @@ mod tests {
             drop_occluding_edges(&p, 40, 40, jump, &mut all);
             assert!(all.iter().all(|k| *k), "jump {jump}");
         }
+    }
+
+    #[test]
+    fn the_plane_test_drops_a_point_off_a_tilted_patch_that_the_median_keeps() {
+        // A sphere of radius 80 mm seen at 0.5 mm per pixel, tilted 1 mm per pixel
+        // along u, with one point 1.6 mm in front of it: within the 2 mm median band.
+        let mut p = Points::default();
+        let bad = (20u16, 20u16);
+        for v in 0..40u16 {
+            for u in 0..40u16 {
+                let (x, y) = (0.5 * (u as f32 - 20.0), 0.5 * (v as f32 - 20.0));
+                let mut z = 700.0 - (80.0f32 * 80.0 - x * x - y * y).sqrt() + 1.0 * u as f32;
+                if (u, v) == bad {
+                    z -= 1.6;
+                }
+                push_point(&mut p, u, v, z);
+            }
+        }
+        let at = |(u, v): (u16, u16)| (0..p.u.len()).find(|&k| (p.u[k], p.v[k]) == (u, v)).unwrap();
+        let median = despeckle_mask(&p, 40, 40, 2.0, 0.0);
+        assert!(median.iter().all(|k| *k), "the median test keeps every point");
+        let keep = despeckle_mask(&p, 40, 40, 2.0, 1.5);
+        let bad_k = at(bad);
+        for (k, kept) in keep.iter().enumerate() {
+            assert_eq!(*kept, k != bad_k, "pixel ({}, {})", p.u[k], p.v[k]);
+        }
+        // Fewer than 6 neighbours in the band: no plane test.
+        assert_eq!(plane_residual(&[(0.0, 0.0, 0.0), (1.0, 1.0, 0.0), (2.0, 0.0, 1.0)], 0.0, 2.0), None);
     }
 
     #[test]
