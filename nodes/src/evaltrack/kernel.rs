@@ -46,10 +46,10 @@ impl Anchor {
         [0, 1, 2].map(|c| w[0] * t[0][c] + w[1] * t[1][c] + w[2] * t[2][c])
     }
 
-    /// The anchored point plus the first frame's offset carried by the triangle's frame
-    /// on `truth`: where the vertex would be had it kept its offset on the surface.
-    pub fn carried(&self, truth: &[[f64; 3]], faces: &[[u32; 3]]) -> [f64; 3] {
-        let q = self.point(truth, faces);
+    /// The anchored point `q` ([`Anchor::point`] on `truth`) plus the first frame's
+    /// offset carried by the triangle's frame there: where the vertex would be had it
+    /// kept its offset on the surface.
+    pub fn carried(&self, q: [f64; 3], truth: &[[f64; 3]], faces: &[[u32; 3]]) -> [f64; 3] {
         let [a, b, c] = faces[self.triangle as usize].map(|k| truth[k as usize]);
         let f = triangle_frame(a, b, c);
         let o = self.offset;
@@ -266,7 +266,7 @@ pub fn frame_errors_with(
             let q = anchors[i].point(truth, faces);
             let p = tracked[i];
             let drift = norm(sub(p, q));
-            let change = norm(sub(p, anchors[i].carried(truth, faces)));
+            let change = norm(sub(p, anchors[i].carried(q, truth, faces)));
             // The anchored point lies on the truth surface, so the drift bounds the
             // surface distance.
             (drift, bvh.distance_within(p, drift), change)

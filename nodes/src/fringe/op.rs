@@ -169,13 +169,16 @@ impl Op for FringeDecode {
                     decoded[f] = d;
                 }
             }
-            let despeckle = p.f64("despeckle_mm")?;
+            let filters = PointFilters {
+                despeckle_mm: p.f64("despeckle_mm")?,
+                plane_mm: p.f64("plane_mm")?,
+                edge_jump_mm: p.f64("edge_jump_mm")?,
+                speckle_px: p.usize("speckle_px")?,
+            };
             let (w, h) = (rig.camera.width as usize, rig.camera.height as usize);
             for (f, (d, &s)) in decoded.iter().zip(&starts).enumerate() {
                 let pts = &d.points;
-                let mut keep = despeckle_mask(pts, w, h, despeckle, p.f64("plane_mm")?);
-                drop_occluding_edges(pts, w, h, p.f64("edge_jump_mm")?, &mut keep);
-                speckle_filter(pts, w, h, despeckle, p.usize("speckle_px")?, &mut keep);
+                let keep = filter_points(pts, w, h, &filters);
                 let instant = dec.instant_image(s);
                 let tex = textures.as_ref().and_then(|t| t.get(&subject)).and_then(|t| t.get(s / per_block));
                 for (k, _) in keep.iter().enumerate().filter(|(_, kept)| **kept) {
@@ -211,6 +214,26 @@ impl Op for FringeDecode {
     }
 }
 
+/// The op's point filters (parameters of the same names).
+pub struct PointFilters {
+    pub despeckle_mm: f64,
+    pub plane_mm: f64,
+    pub edge_jump_mm: f64,
+    pub speckle_px: usize,
+}
+
+/// Points to keep after the op's filters, in order: the 5 x 5 median (and plane) test
+/// ([`despeckle_mask`]), the occluded side of occluding edges
+/// ([`drop_occluding_edges`]) and small islands ([`speckle_filter`]); the first two
+/// read one depth raster built here.
+pub fn filter_points(pts: &super::kernel::Points, w: usize, h: usize, f: &PointFilters) -> Vec<bool> {
+    let depth = depth_raster(pts, w, h);
+    let mut keep = despeckle_mask(pts, &depth, w, f.despeckle_mm, f.plane_mm);
+    drop_occluding_edges(pts, &depth, w, f.edge_jump_mm, &mut keep);
+    speckle_filter(pts, w, h, f.despeckle_mm, f.speckle_px, &mut keep);
+    keep
+}
+
 /// The points' depths on the camera raster (NaN where no point).
 fn depth_raster(pts: &super::kernel::Points, w: usize, h: usize) -> Vec<f32> {
     let mut depth = vec![f32::NAN; w * h];
@@ -224,12 +247,13 @@ fn depth_raster(pts: &super::kernel::Points, w: usize, h: usize) -> Vec<f32> {
 /// 5 x 5 neighbourhood (at least 5 of them) and, when `plane_tol` > 0, within
 /// `plane_tol` of the plane through the neighbours in that band ([`plane_residual`]). A pure function of the points, so the
 /// result does not depend on the thread count.
-pub fn despeckle_mask(pts: &super::kernel::Points, w: usize, h: usize, tol: f64, plane_tol: f64) -> Vec<bool> {
+/// `depth` is the points' [`depth_raster`], `w` pixels wide.
+pub fn despeckle_mask(pts: &super::kernel::Points, depth: &[f32], w: usize, tol: f64, plane_tol: f64) -> Vec<bool> {
     let n = pts.u.len();
     if tol <= 0.0 {
         return vec![true; n];
     }
-    let depth = depth_raster(pts, w, h);
+    let h = depth.len() / w;
     (0..n)
         .into_par_iter()
         .map(|k| {
@@ -299,12 +323,12 @@ fn plane_residual(nb: &[(f64, f64, f64)], med: f64, band: f64) -> Option<f64> {
 /// Drops every point with a 4-neighbour more than `jump` mm nearer the camera: the
 /// occluded side of an occluding edge, where the pixel mixes the two surfaces (and the
 /// projector's shadow of the near one). Judged on all decoded points, whatever `keep`
-/// says; 0 drops nothing.
-pub fn drop_occluding_edges(pts: &super::kernel::Points, w: usize, h: usize, jump: f64, keep: &mut [bool]) {
+/// says (`depth`: their [`depth_raster`]); 0 drops nothing.
+pub fn drop_occluding_edges(pts: &super::kernel::Points, depth: &[f32], w: usize, jump: f64, keep: &mut [bool]) {
     if jump <= 0.0 {
         return;
     }
-    let depth = depth_raster(pts, w, h);
+    let h = depth.len() / w;
     let jump = jump as f32;
     keep.par_iter_mut().enumerate().for_each(|(k, kept)| {
         let (u, v) = (pts.u[k] as usize, pts.v[k] as usize);
@@ -529,7 +553,7 @@ mod tests {
     #[test]
     fn the_median_filter_drops_single_wrong_pixels_and_keeps_a_slope() {
         let (p, wrong) = scene();
-        let keep = despeckle_mask(&p, 40, 40, 1.0, 0.0);
+        let keep = despeckle_mask(&p, &depth_raster(&p, 40, 40), 40, 1.0, 0.0);
         for k in 0..keep.len() {
             let island = wrong[k] && p.z[k] > 710.0 + 0.4 * p.u[k] as f32;
             if wrong[k] && !island {
@@ -559,10 +583,10 @@ mod tests {
                 push_point(&mut p, u, v, z);
             }
         }
-        let median = despeckle_mask(&p, 40, 40, 2.0, 0.0);
+        let median = despeckle_mask(&p, &depth_raster(&p, 40, 40), 40, 2.0, 0.0);
         assert!((0..p.u.len()).filter(|&k| p.u[k] == 20).all(|k| median[k]), "the median test keeps the mixed pixels");
         let mut keep = median.clone();
-        drop_occluding_edges(&p, 40, 40, 20.0, &mut keep);
+        drop_occluding_edges(&p, &depth_raster(&p, 40, 40), 40, 20.0, &mut keep);
         for k in 0..p.u.len() {
             // Column 20 lies 57 mm behind column 19; column 19, the near side, stays.
             assert_eq!(keep[k], median[k] && p.u[k] != 20, "pixel ({}, {})", p.u[k], p.v[k]);
@@ -570,7 +594,7 @@ mod tests {
         // 0 turns it off; a jump larger than the step keeps everything.
         for jump in [0.0, 60.0] {
             let mut all = vec![true; p.u.len()];
-            drop_occluding_edges(&p, 40, 40, jump, &mut all);
+            drop_occluding_edges(&p, &depth_raster(&p, 40, 40), 40, jump, &mut all);
             assert!(all.iter().all(|k| *k), "jump {jump}");
         }
     }
@@ -592,9 +616,9 @@ mod tests {
             }
         }
         let at = |(u, v): (u16, u16)| (0..p.u.len()).find(|&k| (p.u[k], p.v[k]) == (u, v)).unwrap();
-        let median = despeckle_mask(&p, 40, 40, 2.0, 0.0);
+        let median = despeckle_mask(&p, &depth_raster(&p, 40, 40), 40, 2.0, 0.0);
         assert!(median.iter().all(|k| *k), "the median test keeps every point");
-        let keep = despeckle_mask(&p, 40, 40, 2.0, 1.5);
+        let keep = despeckle_mask(&p, &depth_raster(&p, 40, 40), 40, 2.0, 1.5);
         let bad_k = at(bad);
         for (k, kept) in keep.iter().enumerate() {
             assert_eq!(*kept, k != bad_k, "pixel ({}, {})", p.u[k], p.v[k]);
