@@ -26,7 +26,7 @@ impl Op for FringeDecode {
          120 Hz). Colour from the texture image when `textures` is connected. No NaN or infinite coordinate leaves."
     }
     fn version(&self) -> u32 {
-        12
+        13
     }
     fn params(&self) -> Vec<ParamDecl> {
         let d = DecodeConfig::default();
@@ -59,8 +59,8 @@ impl Op for FringeDecode {
             ParamDecl::new(
                 "plane_mm",
                 ParamTy::Float { min: Some(0.0), max: None },
-                0.0,
-                "with it above 0, also drop a point farther than this from the least-squares plane through its 5 x 5 neighbours that lie within despeckle_mm of their median (at least 6 of them; with fewer, no test): over 5 x 5 pixels (2.5 mm) a face is flat to 0.01 mm, and the median test keeps a point up to despeckle_mm off a tilted patch (low-modulation pixels next to a hole, 1.1-1.2 mm off the truth on the spatial capture). At 1.5 it takes the last outliers (paper.toml: temporal, 3 x 150 frames, 3 -> 0 points over 1 mm, max 0.87 mm; spatial s2 and s3, 20 frames each, 1 -> 0) for 4-23 points per frame of ~100K at steep edges. Off by default: fit.initial's p99 on tests/graphs/fit.toml goes 0.970 -> 1.027 mm at 1.5 (1.038 at 2.0, 0.970 at 3.0), over its 1 mm target; that p99 moves this much for a handful of points (see README). 0 turns it off",
+                1.5,
+                "also drop a point farther than this from the least-squares plane through its 5 x 5 neighbours that lie within despeckle_mm of their median (at least 6 of them; with fewer, no test): over 5 x 5 pixels (2.5 mm) a face is flat to 0.01 mm, and the median test keeps a point up to despeckle_mm off a tilted patch (low-modulation pixels next to a hole, 1.1-1.2 mm off the truth on the spatial capture). At 1.5 (the default since v13) it takes the last outliers (paper.toml: temporal, 3 x 150 frames, 3 -> 0 points over 1 mm, max 0.87 mm; spatial s2 and s3, 20 frames each, 1 -> 0) for 4-23 points per frame of ~100K at steep edges. It was off in v12 because fit.initial v6 (3 lattice levels) was sensitive to those few points (tests/graphs/fit.toml p99 0.970 -> 1.027 mm); fit.initial v7 (4 levels) gives 0.769 mm without the test and 0.766 with it. 0 turns it off",
             ),
             ParamDecl::new(
                 "edge_jump_mm",

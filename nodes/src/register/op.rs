@@ -402,7 +402,7 @@ impl Op for FitInitial {
          model, in the camera frame."
     }
     fn version(&self) -> u32 {
-        6
+        7
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![
@@ -461,7 +461,13 @@ impl Op for FitInitial {
                  0 turns it off",
             ),
         ];
-        p.extend(ffd_param_decls(3, 10));
+        p.extend(ffd_param_decls(4, 10));
+        if let Some(l) = p.iter_mut().find(|d| d.name == "levels") {
+            l.doc = "lattice levels, cells halved per axis from one to the next while above min_cell_mm: 4 ends \
+                     at 5 mm cells across the face (40, 20, 10, 5 mm), fine enough for the lips and the eyelids. \
+                     v7; with 3 (10 mm, v6) tests/graphs/fit.toml's mean / p99 distance to the truth was 0.146 / \
+                     0.970 mm, with 4 it is 0.105 / 0.769 mm, at about 4x the time (7 -> 29 s for one subject)";
+        }
         p
     }
     fn inputs(&self) -> Vec<PortDecl> {
