@@ -14,6 +14,7 @@ use crate::register::kernel::fit::{fit_with_scan, FitParams};
 use crate::register::op::{ffd_param_decls, ffd_params, read_scans, subject_mesh, tracked_mesh_table, ScanFrame};
 use crate::rig::Camera;
 use crate::track::kernel::photometric::{self, PhotometricParams, TextureFrame, TexturedPixel};
+use crate::track::kernel::slide::slide_gates;
 
 /// Reads a `stencils` table: one (parent, weight) list per fine vertex, in vertex order.
 pub fn read_stencils(batch: &arrow_array::RecordBatch, port: &str) -> Result<Vec<Vec<(u32, f64)>>, OpError> {
@@ -72,7 +73,9 @@ impl Op for TrackFine {
         "Fine tracking (paper §3): for every frame, the coarse tracker's motion of the coarse nodes is carried onto the \
          subject's fine base mesh through the subdivision stencils (fine = base + S (coarse_t - coarse_base)), and that \
          mesh starts the cubic B-spline FFD fit to the frame's scan (SSD of the distance embeddings over the surface and \
-         its narrow-band clones, bending energy, robust loss). With `init = \"previous\"` the fit starts from the \
+         its narrow-band clones, bending energy, robust loss, and a penalty on sliding along the scan that holds \
+         the surface where the scan's distances did not change since the first frame: `slide_*`). With \
+         `init = \"previous\"` the fit starts from the \
          previous frame's fine result plus the coarse motion since then (temporal coherence; frames then run in \
          sequence). With `capture` connected (for its calibration) and points that carry r, g, b, a texture term \
          (model-based optical flow, after the image term of the paper's coarse tracker [GVM03]; docs/tracking.md) \
@@ -81,7 +84,7 @@ impl Op for TrackFine {
          A frame whose fit keeps too few inliers is flagged in `quality` and keeps its starting mesh."
     }
     fn version(&self) -> u32 {
-        5
+        6
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![
@@ -96,6 +99,24 @@ impl Op for TrackFine {
                 ParamTy::Float { min: Some(0.0), max: None },
                 0.1,
                 "weight (1/mm^2) of the prior that keeps the FFD near its start, w |d|^2 / n over the active control displacements: the distance data see motion along the normals only, so without it the fit may slide the surface along itself. With the texture term (v5), paper.toml, 3 x 150 frames, mean drift / worst frame / max: 0.1 gives 0.270 / 0.75 / 7.5 mm, 0.3 gives 0.270 / 0.84 / 8.2 mm; track.toml, mean drift s1 / s2 / s3: 0.03 gives 0.348 / 0.507 / 0.305 mm, 0.1 gives 0.332 / 0.544 / 0.281, 0.3 gives 0.347 / 0.612 / 0.277, 1.0 gives 0.381 / 0.732 / 0.279, 0 diverges (1.0-1.1 mm): larger weights keep the rest frames steadier (paper.toml's last 50 frames 0.177-0.252 mm at 0.3, 0.185-0.264 at 0.1) but hold the apex back. Without the texture term (v4) 0.3 was best (0.424 / 2.14 mm on paper.toml against 0.451 / 1.96 at 0.1)",
+            ),
+            ParamDecl::new(
+                "slide_weight",
+                ParamTy::Float { min: Some(0.0), max: None },
+                10.0,
+                "weight (1/mm^2) of the FFD fit's penalty on sliding the surface along the scan (fit.initial's tangential_weight), scaled per vertex by the gate below: held where the vertex's neighbourhood fits this frame's scan as the base mesh fitted the first frame's, free where the distances changed (v6; docs/tracking.md). paper.toml, 3 x 150 frames, fine drift / drift change (last 50 frames, rest) / worst frame / max: 0 (v5) gives 0.191 / 0.130 (0.066-0.091) / 0.68 / 6.8 mm, 10 gives 0.178 / 0.102 (0.039-0.050) / 0.68 / 6.9; tests/graphs/track.toml (8 frames of a fast smile), worst frame / mean 0.389 / 0.282 -> 0.384 / 0.281 mm. With the gentler gate s^2 / (s^2 + R^2), whose tail leaves some hold where the distances changed, the apex was held back (0.184 / 0.72 / 7.2 mm); the same penalty without a gate (0.3-3, tried before) more so. 0 turns it off",
+            ),
+            ParamDecl::new(
+                "slide_gate_mm",
+                ParamTy::Float { min: Some(1e-6), max: None },
+                0.05,
+                "the gate's scale: a vertex's factor on slide_weight is exp(-R^2 / s^2), R the RMS over its neighbourhood of how much the signed distance to the scan changed from the base mesh on the first frame to this frame's start",
+            ),
+            ParamDecl::new(
+                "slide_radius_mm",
+                ParamTy::Float { min: Some(1e-3), max: None },
+                10.0,
+                "radius (mm) of that neighbourhood",
             ),
             ParamDecl::new(
                 "refine",
@@ -177,6 +198,11 @@ impl Op for TrackFine {
         let previous = ctx.params.str("init")? == "previous";
         let min_inliers = ctx.params.f64("min_inlier_fraction")?;
         let refine = ctx.params.bool("refine")?;
+        let slide = Slide {
+            weight: ctx.params.f64("slide_weight")?,
+            sigma: ctx.params.f64("slide_gate_mm")?,
+            radius: ctx.params.f64("slide_radius_mm")?,
+        };
         let feature_vertices: Vec<usize> = match (ctx.params.bool("feature_constraints")?, inputs.opt("features")) {
             (true, Some(f)) => io::u32_column(f, "features", "vertex")?.into_iter().map(|v| v as usize).collect(),
             _ => Vec::new(),
@@ -236,6 +262,17 @@ impl Op for TrackFine {
                 (Some(t), Some(f0)) => Some(t.reference(s, f0.frame, b, &faces)?),
                 _ => None,
             };
+            // The base mesh's signed distances to the first frame's scan: the reference
+            // of the sliding gate.
+            let base_distances = match frames.first() {
+                Some(f0) if refine && slide.weight > 0.0 => {
+                    let scan: Vec<[f64; 3]> = f0.points.iter().map(|p| p.xyz).collect();
+                    let sd = ScanDistance::build(&scan, &params.distance)
+                        .map_err(|e| OpError::new(format!("input `points`, subject {s} frame {}: {e}", f0.frame)))?;
+                    Some(signed_distances(&sd, b, params.max_distance))
+                }
+                _ => None,
+            };
             let fit_frame = |start: Vec<[f64; 3]>, f: &ScanFrame| -> (Vec<[f64; 3]>, FrameQuality) {
                 if !refine {
                     let q =
@@ -259,7 +296,22 @@ impl Op for TrackFine {
                     _ => (start, None, String::new()),
                 };
                 let constraints = project_features(&start, &feature_vertices, &sd);
-                match fit_with_scan(&start, &faces, &sd, &constraints, &params) {
+                let gated;
+                let fit_params = match &base_distances {
+                    Some(r0) => {
+                        let now = signed_distances(&sd, &start, params.max_distance);
+                        let change: Vec<Option<f64>> =
+                            now.iter().zip(r0).map(|(a, b)| a.zip(*b).map(|(a, b)| a - b)).collect();
+                        gated = FitParams {
+                            tangential_weight: slide.weight,
+                            tangential_vertex_weights: slide_gates(&start, &change, slide.radius, slide.sigma),
+                            ..params.clone()
+                        };
+                        &gated
+                    }
+                    None => &params,
+                };
+                match fit_with_scan(&start, &faces, &sd, &constraints, fit_params) {
                     Ok(r) => {
                         let ok = r.inlier_fraction >= min_inliers;
                         let q = FrameQuality {
@@ -372,6 +424,25 @@ fn project_features(start: &[[f64; 3]], features: &[usize], sd: &ScanDistance) -
         out.push((v, [q[0], q[1], q[2]]));
     }
     out
+}
+
+/// The sliding gate's parameters (`slide_*`).
+struct Slide {
+    weight: f64,
+    sigma: f64,
+    radius: f64,
+}
+
+/// Each vertex's signed distance to the scan, `None` over a hole, at the scan's
+/// rim or farther than `max_distance`.
+fn signed_distances(sd: &ScanDistance, vertices: &[[f64; 3]], max_distance: f64) -> Vec<Option<f64>> {
+    vertices
+        .par_iter()
+        .map(|p| {
+            let m = sd.query(&nalgebra::Vector3::new(p[0], p[1], p[2]));
+            (m.usable() && m.signed.abs() <= max_distance).then_some(m.signed)
+        })
+        .collect()
 }
 
 /// Subject, frame, camera image, fine vertices, quality.

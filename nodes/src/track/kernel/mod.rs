@@ -18,6 +18,7 @@ pub mod fit;
 pub mod photometric;
 pub mod rig;
 pub mod sequence;
+pub mod slide;
 pub mod synthetic;
 
 #[cfg(test)]

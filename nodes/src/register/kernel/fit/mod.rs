@@ -229,6 +229,11 @@ pub struct FitParams {
     /// lattice smooth; this term holds the surface where the data leave it
     /// free without resisting its motion along the normals. Default 0 (off).
     pub tangential_weight: f64,
+    /// Per model vertex, a factor (>= 0) on `tangential_weight` for the
+    /// samples of that vertex (its surface sample and clones): a caller that
+    /// knows where sliding is plausible (a tracker, where the scan changed)
+    /// frees the surface there and holds it elsewhere. Empty: 1 everywhere.
+    pub tangential_vertex_weights: Vec<f64>,
 }
 
 impl Default for FitParams {
@@ -255,6 +260,7 @@ impl Default for FitParams {
             initial: None,
             temporal_weight: 0.0,
             tangential_weight: 0.0,
+            tangential_vertex_weights: Vec::new(),
         }
     }
 }
@@ -280,6 +286,11 @@ impl FitParams {
         self.solver.validate().map_err(RegisterError::BadParameter)?;
         if !(self.tangential_weight.is_finite() && self.tangential_weight >= 0.0) {
             return bad(format!("tangential_weight must be >= 0, got {}", self.tangential_weight));
+        }
+        if let Some((i, w)) =
+            self.tangential_vertex_weights.iter().enumerate().find(|(_, w)| !(w.is_finite() && **w >= 0.0))
+        {
+            return bad(format!("tangential_vertex_weights[{i}] must be finite and >= 0, got {w}"));
         }
         if !(self.temporal_weight.is_finite() && self.temporal_weight >= 0.0) {
             return bad(format!("temporal_weight must be >= 0, got {}", self.temporal_weight));
@@ -397,6 +408,8 @@ struct Sample {
     pos: Vector3<f64>,
     value: f64,
     surface: bool,
+    /// Factor on the tangential weight (`FitParams::tangential_vertex_weights`).
+    tangential: f64,
 }
 
 /// Fits the model to the scan. See the module documentation for the energy
@@ -439,6 +452,14 @@ pub fn fit_with_scan(
         }
     }
     // Band samples.
+    let tw = &params.tangential_vertex_weights;
+    if !tw.is_empty() && tw.len() != model_vertices.len() {
+        return Err(RegisterError::BadParameter(format!(
+            "tangential_vertex_weights has {} entries for {} model vertices",
+            tw.len(),
+            model_vertices.len()
+        )));
+    }
     let mut samples = Vec::new();
     for i in (0..model_vertices.len()).step_by(params.sample_stride) {
         let x = v3(&model_vertices[i]);
@@ -446,8 +467,9 @@ pub fn fit_with_scan(
         if n == Vector3::zeros() {
             continue;
         }
+        let tangential = tw.get(i).copied().unwrap_or(1.0);
         for &o in &params.clone_offsets {
-            samples.push(Sample { pos: x + o * n, value: o, surface: o == 0.0 });
+            samples.push(Sample { pos: x + o * n, value: o, surface: o == 0.0, tangential });
         }
     }
     if samples.is_empty() {
@@ -681,6 +703,8 @@ struct LevelSystem {
     /// cell it stands for) and its weights on this lattice.
     kept: Vec<u32>,
     mult: Vec<f64>,
+    /// Per used sample, its factor on the tangential weight.
+    tang: Vec<f64>,
     total_mult: f64,
     weights: Vec<PointWeights>,
     /// Active cells (flat indices, increasing); the used samples of cell
@@ -930,9 +954,11 @@ fn build_level_opts(
             }
         }
     }
+    let tang: Vec<f64> = kept.iter().map(|&s| samples[s as usize].tangential).collect();
     let mut sys = LevelSystem {
         kept,
         mult,
+        tang,
         total_mult,
         weights,
         cells,
@@ -1112,11 +1138,11 @@ fn energy(
     let tau = params.tangential_weight;
     let mut data = 0.0;
     let mut rejected = 0.0;
-    for ((e, m), &w) in evals.iter().zip(mask.iter()).zip(sys.mult.iter()) {
+    for (((e, m), &w), &t) in evals.iter().zip(mask.iter()).zip(sys.mult.iter()).zip(sys.tang.iter()) {
         if m.usable {
             data += w * params.loss.rho(e.r.clamp(-params.max_distance, params.max_distance));
             if tau > 0.0 {
-                data += w * tau * tangential(&m.normal, &e.u).norm_squared();
+                data += w * tau * t * tangential(&m.normal, &e.u).norm_squared();
             }
         } else {
             rejected += w;
@@ -1215,7 +1241,7 @@ fn assemble(
                     ];
                     // The tangential term: tau (I - n n^T) in the same six entries,
                     // its (half) gradient tau w (I - n n^T) u below.
-                    let ta = params.tangential_weight * inv_n * sys.mult[s];
+                    let ta = params.tangential_weight * inv_n * sys.mult[s] * sys.tang[s];
                     let tg = if ta > 0.0 {
                         let p = [
                             1.0 - n[0] * n[0],

@@ -119,6 +119,9 @@ fn plane_setup() -> (Lattice, Vec<Sample>, ScanDistance, FitParams) {
             pos: Vector3::new(x, y, 497.0 + 0.2 * x - 0.1 * y + 2.0 * rng.uniform()),
             value: o,
             surface: o == 0.0,
+            // Per-vertex factors on the tangential weight, so that the check
+            // covers them too.
+            tangential: 0.5 + rng.uniform(),
         });
     }
     let pts: Vec<[f64; 3]> = samples.iter().map(|s| [s.pos[0], s.pos[1], s.pos[2]]).collect();
@@ -250,6 +253,13 @@ fn bad_input_is_reported() {
     assert!(matches!(err, Err(RegisterError::BadModel(_))));
     let bad = FitParams { levels: 0, ..fast_params() };
     assert!(matches!(fit(&model.vertices, &model.faces, &scan, &cons, &bad), Err(RegisterError::BadParameter(_))));
+    // Per-vertex tangential factors: one per model vertex, finite and >= 0.
+    let short = FitParams { tangential_weight: 1.0, tangential_vertex_weights: vec![1.0; 3], ..fast_params() };
+    assert!(matches!(fit(&model.vertices, &model.faces, &scan, &cons, &short), Err(RegisterError::BadParameter(_))));
+    let mut w = vec![1.0; model.vertices.len()];
+    w[7] = -1.0;
+    let negative = FitParams { tangential_weight: 1.0, tangential_vertex_weights: w, ..fast_params() };
+    assert!(matches!(fit(&model.vertices, &model.faces, &scan, &cons, &negative), Err(RegisterError::BadParameter(_))));
     // One vertex with two different targets cannot be satisfied.
     let v = cons[0].0;
     let conflicting = [(v, [0.0, 0.0, 600.0]), (v, [1.0, 0.0, 600.0])];
