@@ -263,14 +263,10 @@ impl Op for TrackFine {
                 _ => None,
             };
             // The base mesh's signed distances to the first frame's scan: the reference
-            // of the sliding gate.
+            // of the sliding gate (none, and no gate, when that scan is unusable: the
+            // frame itself is then flagged by its own fit below).
             let base_distances = match frames.first() {
-                Some(f0) if refine && slide.weight > 0.0 => {
-                    let scan: Vec<[f64; 3]> = f0.points.iter().map(|p| p.xyz).collect();
-                    let sd = ScanDistance::build(&scan, &params.distance)
-                        .map_err(|e| OpError::new(format!("input `points`, subject {s} frame {}: {e}", f0.frame)))?;
-                    Some(signed_distances(&sd, b, params.max_distance))
-                }
+                Some(f0) if refine && slide.weight > 0.0 => gate_reference(f0, b, &params),
                 _ => None,
             };
             let fit_frame = |start: Vec<[f64; 3]>, f: &ScanFrame| -> (Vec<[f64; 3]>, FrameQuality) {
@@ -431,6 +427,14 @@ struct Slide {
     weight: f64,
     sigma: f64,
     radius: f64,
+}
+
+/// The sliding gate's reference: the base mesh's signed distances to `first`'s
+/// scan, or `None` when that scan cannot give a distance function (too few points).
+fn gate_reference(first: &ScanFrame, base: &[[f64; 3]], params: &FitParams) -> Option<Vec<Option<f64>>> {
+    let scan: Vec<[f64; 3]> = first.points.iter().map(|p| p.xyz).collect();
+    let sd = ScanDistance::build(&scan, &params.distance).ok()?;
+    Some(signed_distances(&sd, base, params.max_distance))
 }
 
 /// Each vertex's signed distance to the scan, `None` over a hole, at the scan's
@@ -622,4 +626,35 @@ fn photometric_params(p: &Params) -> Result<PhotometricParams, OpError> {
     };
     out.validate().map_err(OpError::new)?;
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::register::kernel::landmarks::PixelPoint;
+
+    fn plane_frame(n: usize) -> ScanFrame {
+        let points = (0..n * n)
+            .map(|i| {
+                let (x, y) = ((i % n) as f64 * 0.5, (i / n) as f64 * 0.5);
+                PixelPoint { u: (i % n) as f64, v: (i / n) as f64, xyz: [x, y, 500.0] }
+            })
+            .collect();
+        ScanFrame { frame: 0, image: None, points }
+    }
+
+    #[test]
+    fn the_gate_reference_is_the_base_distance_and_an_unusable_first_scan_turns_the_gate_off() {
+        let params = FitParams::tracking();
+        // A vertex 0.3 mm in front of a 20 x 20 mm plane, one over its middle, one far off.
+        let base = [[10.0, 10.0, 499.7], [10.0, 10.0, 500.0], [10.0, 10.0, 560.0]];
+        let r = gate_reference(&plane_frame(41), &base, &params).expect("a usable scan");
+        assert!((r[0].unwrap().abs() - 0.3).abs() < 1e-9, "{r:?}");
+        assert!(r[1].unwrap().abs() < 1e-9, "{r:?}");
+        assert_eq!(r[2], None, "beyond max_distance: {r:?}");
+        // A first frame of one point gives no distance function: no gate, no error.
+        assert_eq!(gate_reference(&plane_frame(1), &base, &params), None);
+        let empty = ScanFrame { frame: 0, image: None, points: Vec::new() };
+        assert_eq!(gate_reference(&empty, &base, &params), None);
+    }
 }
