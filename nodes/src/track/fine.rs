@@ -440,12 +440,9 @@ fn gate_reference(first: &ScanFrame, base: &[[f64; 3]], params: &FitParams) -> O
 /// Each vertex's signed distance to the scan, `None` over a hole, at the scan's
 /// rim or farther than `max_distance`.
 fn signed_distances(sd: &ScanDistance, vertices: &[[f64; 3]], max_distance: f64) -> Vec<Option<f64>> {
-    vertices
-        .par_iter()
-        .map(|p| {
-            let m = sd.query(&nalgebra::Vector3::new(p[0], p[1], p[2]));
-            (m.usable() && m.signed.abs() <= max_distance).then_some(m.signed)
-        })
+    sd.query_many(vertices)
+        .into_iter()
+        .map(|m| (m.usable() && m.signed.abs() <= max_distance).then_some(m.signed))
         .collect()
 }
 
