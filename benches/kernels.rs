@@ -11,7 +11,9 @@
 //!   tracking preset (issue 5);
 //! - the fine tracker's texture term on one 512 x 512 frame of the ICT face: building
 //!   the smoothed texture frame, and one pass of the correction for the face's own
-//!   vertices slid 1 mm along the skin (issue 6).
+//!   vertices slid 1 mm along the skin (issue 6);
+//! - the fine tracker's temporal smoothing of one subject's 150 frames of the ICT
+//!   face (9,409 vertices), at track.fine's defaults (issue 6).
 //!
 //! `cargo bench --bench kernels`. Figures depend on the machine's load: this is a
 //! 2-core machine.
@@ -235,5 +237,39 @@ fn bench_texture(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench_render, bench_decode, bench_lle, bench_grbf, bench_texture);
+fn bench_smooth(c: &mut Criterion) {
+    use faceflow_nodes::track::kernel::smooth::smooth_corrections;
+    let (v, ..) = ict_face();
+    // 150 frames: the head turning by 0.1 degree per frame, and a correction
+    // of up to 0.1 mm that changes with the frame.
+    let frames: Vec<u32> = (0..150).collect();
+    let starts: Vec<Vec<[f64; 3]>> = frames
+        .iter()
+        .map(|&t| {
+            let (s, c) = (t as f64 * 0.1f64).to_radians().sin_cos();
+            v.iter().map(|p| [c * p[0] + s * (p[2] - 790.0), p[1], -s * p[0] + c * (p[2] - 790.0) + 790.0]).collect()
+        })
+        .collect();
+    let fitted: Vec<Option<Vec<[f64; 3]>>> = starts
+        .iter()
+        .enumerate()
+        .map(|(t, m)| {
+            Some(
+                m.iter()
+                    .enumerate()
+                    .map(|(i, p)| [p[0], p[1], p[2] + 0.1 * (((i * 7 + t * 13) % 17) as f64 / 17.0)])
+                    .collect(),
+            )
+        })
+        .collect();
+    let mut g = c.benchmark_group("track_fine");
+    g.sample_size(10);
+    let name = format!("smooth_150_frames_{}_vertices", v.len());
+    g.bench_function(&name, |b| {
+        b.iter(|| std::hint::black_box(smooth_corrections(&starts, &fitted, &frames, 3.0, 0.05, 0.4).unwrap()))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench_render, bench_decode, bench_lle, bench_grbf, bench_texture, bench_smooth);
 criterion_main!(benches);

@@ -15,6 +15,7 @@ use crate::register::op::{ffd_param_decls, ffd_params, read_scans, subject_mesh,
 use crate::rig::Camera;
 use crate::track::kernel::photometric::{self, PhotometricParams, TextureFrame, TexturedPixel};
 use crate::track::kernel::slide::slide_gates;
+use crate::track::kernel::smooth::smooth_corrections;
 
 /// Reads a `stencils` table: one (parent, weight) list per fine vertex, in vertex order.
 pub fn read_stencils(batch: &arrow_array::RecordBatch, port: &str) -> Result<Vec<Vec<(u32, f64)>>, OpError> {
@@ -81,10 +82,14 @@ impl Op for TrackFine {
          (model-based optical flow, after the image term of the paper's coarse tracker [GVM03]; docs/tracking.md) \
          corrects the start before the fit and the fit's result after it, so that every visible vertex keeps the \
          texture intensity it had in the first frame: the distance data cannot see the skin sliding along itself. \
+         Once every frame is fitted, each frame's non-rigid correction (fitted minus carried coarse, its rigid part \
+         kept per frame) is averaged with its neighbours' over time, per vertex and only among frames where \
+         neither the coarse tracker nor the fit moved the vertex (a bilateral filter in time: `smooth_*`), which \
+         takes out the per-frame noise of the fit and the texture term without smoothing the coarse motion. \
          A frame whose fit keeps too few inliers is flagged in `quality` and keeps its starting mesh."
     }
     fn version(&self) -> u32 {
-        6
+        7
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![
@@ -117,6 +122,24 @@ impl Op for TrackFine {
                 ParamTy::Float { min: Some(1e-3), max: None },
                 10.0,
                 "radius (mm) of that neighbourhood",
+            ),
+            ParamDecl::new(
+                "smooth_frames",
+                ParamTy::Float { min: Some(0.0), max: Some(100.0) },
+                3.0,
+                "sigma (frames) of a Gaussian over neighbouring frames of each frame's correction, the fitted mesh minus the coarse result carried onto the fine level: its rigid part is kept per frame, the rest averaged, each neighbour's rotated first by the rigid motion between the two frames' starts; the coarse motion itself is not smoothed (v7; docs/tracking.md). paper.toml, 3 x 150 frames, fine drift / drift change (last 50 frames, rest) / worst frame: 0 (v6) gives 0.178 / 0.102 (0.039-0.050) / 0.68 mm, 3 with the two factors below 0.171 / 0.089 (0.026-0.033) / 0.67; time alone (no factors) at 2 frames 0.179 / 0.101 / 0.77: s2's smile starts within 3 frames of the first, whose correction then took some of it. 0 turns it off",
+            ),
+            ParamDecl::new(
+                "smooth_shape_mm",
+                ParamTy::Float { min: Some(0.0), max: None },
+                0.05,
+                "scale (mm) of the smoothing's second factor exp(-D^2 / (2 s^2)) on a neighbour's weight, per vertex, D the distance the vertex's coarse result moved between the two frames once the head's motion is taken out: where the expression changes, the neighbour counts less (a bilateral filter in time). paper.toml with smooth_frames 3 and no third factor: 0.03 and 0.05 give 0.170 mm fine drift. 0 turns the factor off",
+            ),
+            ParamDecl::new(
+                "smooth_fit_mm",
+                ParamTy::Float { min: Some(0.0), max: None },
+                0.4,
+                "scale (mm) of the smoothing's third factor, the same with D the distance between the vertex's two fitted positions (head motion taken out): where the fit moved the skin and the coarse tracker did not (an expression it missed), the neighbour counts less. tests/graphs/track.toml (a smile in 8 frames, the rig lagging it everywhere), worst frame / mean drift: 0.384 / 0.281 mm unsmoothed (v6), 0.395 / 0.284 without this factor, 0.389 / 0.282 at 0.4, 0.386 / 0.281 at 0.2; paper.toml 0.170 / 0.171 / 0.172 mm fine drift. 0 turns the factor off",
             ),
             ParamDecl::new(
                 "refine",
@@ -198,6 +221,9 @@ impl Op for TrackFine {
         let previous = ctx.params.str("init")? == "previous";
         let min_inliers = ctx.params.f64("min_inlier_fraction")?;
         let refine = ctx.params.bool("refine")?;
+        let smooth = ctx.params.f64("smooth_frames")?;
+        let smooth_shape = ctx.params.f64("smooth_shape_mm")?;
+        let smooth_fit = ctx.params.f64("smooth_fit_mm")?;
         let slide = Slide {
             weight: ctx.params.f64("slide_weight")?,
             sigma: ctx.params.f64("slide_gate_mm")?,
@@ -366,6 +392,17 @@ impl Op for TrackFine {
                         fit_frame(start, f)
                     })
                     .collect()
+            };
+            let results = if refine && smooth > 0.0 {
+                let starts: Vec<Vec<[f64; 3]>> =
+                    frames.iter().map(|f| carry(b, &stencils, coarse_of[&f.frame], &coarse_ref)).collect();
+                let fitted: Vec<Option<Vec<[f64; 3]>>> = results.iter().map(|(v, q)| q.ok.then(|| v.clone())).collect();
+                let numbers: Vec<u32> = frames.iter().map(|f| f.frame).collect();
+                let smoothed = smooth_corrections(&starts, &fitted, &numbers, smooth, smooth_shape, smooth_fit)
+                    .map_err(|e| OpError::new(format!("subject {s}: temporal smoothing: {e}")))?;
+                results.into_iter().zip(smoothed).map(|((v, q), m)| (m.unwrap_or(v), q)).collect()
+            } else {
+                results
             };
             for (f, (v, q)) in frames.iter().zip(results) {
                 out_frames.push((s.clone(), f.frame, f.image, v, q));

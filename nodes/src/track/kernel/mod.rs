@@ -19,6 +19,7 @@ pub mod photometric;
 pub mod rig;
 pub mod sequence;
 pub mod slide;
+pub mod smooth;
 pub mod synthetic;
 
 #[cfg(test)]
