@@ -250,18 +250,17 @@ fn bench_smooth(c: &mut Criterion) {
             v.iter().map(|p| [c * p[0] + s * (p[2] - 790.0), p[1], -s * p[0] + c * (p[2] - 790.0) + 790.0]).collect()
         })
         .collect();
-    let fitted: Vec<Option<Vec<[f64; 3]>>> = starts
+    let fitted_meshes: Vec<Vec<[f64; 3]>> = starts
         .iter()
         .enumerate()
         .map(|(t, m)| {
-            Some(
-                m.iter()
-                    .enumerate()
-                    .map(|(i, p)| [p[0], p[1], p[2] + 0.1 * (((i * 7 + t * 13) % 17) as f64 / 17.0)])
-                    .collect(),
-            )
+            m.iter()
+                .enumerate()
+                .map(|(i, p)| [p[0], p[1], p[2] + 0.1 * (((i * 7 + t * 13) % 17) as f64 / 17.0)])
+                .collect()
         })
         .collect();
+    let fitted: Vec<Option<&[[f64; 3]]>> = fitted_meshes.iter().map(|m| Some(m.as_slice())).collect();
     let mut g = c.benchmark_group("track_fine");
     g.sample_size(10);
     let name = format!("smooth_150_frames_{}_vertices", v.len());

@@ -396,7 +396,8 @@ impl Op for TrackFine {
             let results = if refine && smooth > 0.0 {
                 let starts: Vec<Vec<[f64; 3]>> =
                     frames.iter().map(|f| carry(b, &stencils, coarse_of[&f.frame], &coarse_ref)).collect();
-                let fitted: Vec<Option<Vec<[f64; 3]>>> = results.iter().map(|(v, q)| q.ok.then(|| v.clone())).collect();
+                let fitted: Vec<Option<&[[f64; 3]]>> =
+                    results.iter().map(|(v, q)| q.ok.then_some(v.as_slice())).collect();
                 let numbers: Vec<u32> = frames.iter().map(|f| f.frame).collect();
                 let smoothed = smooth_corrections(&starts, &fitted, &numbers, smooth, smooth_shape, smooth_fit)
                     .map_err(|e| OpError::new(format!("subject {s}: temporal smoothing: {e}")))?;

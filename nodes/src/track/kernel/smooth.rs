@@ -15,6 +15,7 @@
 //! gently, wherever the fitted meshes moved apart (an expression the coarse
 //! tracker missed): a bilateral filter in time.
 
+use nalgebra::Vector3;
 use rayon::prelude::*;
 
 use crate::register::kernel::rigid::{procrustes, ScaleMode, Similarity};
@@ -41,7 +42,7 @@ use crate::register::kernel::rigid::{procrustes, ScaleMode, Similarity};
 /// increasing order; otherwise an error says which.
 pub fn smooth_corrections(
     starts: &[Vec<[f64; 3]>],
-    fitted: &[Option<Vec<[f64; 3]>>],
+    fitted: &[Option<&[[f64; 3]]>],
     frames: &[u32],
     sigma: f64,
     shape_mm: f64,
@@ -70,7 +71,7 @@ pub fn smooth_corrections(
         }
     }
     if sigma <= 0.0 || !sigma.is_finite() {
-        return Ok(fitted.to_vec());
+        return Ok(fitted.iter().map(|f| f.map(<[[f64; 3]]>::to_vec)).collect());
     }
     // Each frame's correction splits into a rigid part (the start's pose
     // error: the coarse tracker's head pose is fitted per frame, and its error
@@ -80,7 +81,7 @@ pub fn smooth_corrections(
         .iter()
         .zip(fitted)
         .map(|(s, f)| {
-            f.as_ref().map(|f| match procrustes(s, f, ScaleMode::Fixed) {
+            f.map(|f| match procrustes(s, f, ScaleMode::Fixed) {
                 Ok(t) => t.apply_all(s),
                 Err(_) => s.clone(),
             })
@@ -89,7 +90,7 @@ pub fn smooth_corrections(
     let reach = (3.0 * sigma).ceil() as i64;
     let smoothed = |t: usize| -> Option<Vec<[f64; 3]>> {
         let at = aligned[t].as_ref()?;
-        let ft = fitted[t].as_ref()?;
+        let ft = fitted[t]?;
         let mut acc = vec![[0.0f64; 3]; at.len()];
         let mut total = vec![0.0f64; at.len()];
         for k in 0..n {
@@ -97,7 +98,7 @@ pub fn smooth_corrections(
             if dt.abs() > reach {
                 continue;
             }
-            let (Some(fk), Some(ak)) = (&fitted[k], &aligned[k]) else { continue };
+            let (Some(fk), Some(ak)) = (fitted[k], &aligned[k]) else { continue };
             // The rigid motion taking frame k's aligned start onto frame t's
             // (identity for k = t, or when it cannot be fitted: a degenerate
             // mesh).
@@ -112,16 +113,14 @@ pub fn smooth_corrections(
                 // once the head's motion is taken out.
                 let mut w = w_time;
                 if shape_mm > 0.0 && k != t {
-                    let moved = m.apply(&nalgebra::Vector3::new(q[0], q[1], q[2]))
-                        - nalgebra::Vector3::new(at[v][0], at[v][1], at[v][2]);
+                    let moved = m.apply(&Vector3::from(*q)) - Vector3::from(at[v]);
                     w *= (-moved.norm_squared() / (2.0 * shape_mm * shape_mm)).exp();
                 }
                 if fit_mm > 0.0 && k != t {
-                    let moved = m.apply(&nalgebra::Vector3::new(p[0], p[1], p[2]))
-                        - nalgebra::Vector3::new(ft[v][0], ft[v][1], ft[v][2]);
+                    let moved = m.apply(&Vector3::from(*p)) - Vector3::from(ft[v]);
                     w *= (-moved.norm_squared() / (2.0 * fit_mm * fit_mm)).exp();
                 }
-                let d = m.rotation * nalgebra::Vector3::new(p[0] - q[0], p[1] - q[1], p[2] - q[2]);
+                let d = m.rotation * (Vector3::from(*p) - Vector3::from(*q));
                 for c in 0..3 {
                     a[c] += w * d[c];
                 }
@@ -142,7 +141,12 @@ pub fn smooth_corrections(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{Rotation3, Vector3};
+    use nalgebra::Rotation3;
+
+    /// The fitted meshes as the kernel takes them.
+    fn refs(fitted: &[Option<Vec<[f64; 3]>>]) -> Vec<Option<&[[f64; 3]]>> {
+        fitted.iter().map(|f| f.as_deref()).collect()
+    }
 
     fn mesh(seed: u64) -> Vec<[f64; 3]> {
         let mut x = seed;
@@ -184,7 +188,7 @@ mod tests {
         let fitted: Vec<Option<Vec<[f64; 3]>>> =
             (0..n).map(|t| Some(add(&starts[t], &rotate(&corr, (2.0 * t as f64).to_radians())))).collect();
         let frames: Vec<u32> = (0..n as u32).collect();
-        let out = smooth_corrections(&starts, &fitted, &frames, 2.0, 0.0, 0.0).unwrap();
+        let out = smooth_corrections(&starts, &refs(&fitted), &frames, 2.0, 0.0, 0.0).unwrap();
         for t in 0..n {
             let (a, b) = (out[t].as_ref().unwrap(), fitted[t].as_ref().unwrap());
             let e = a
@@ -221,7 +225,7 @@ mod tests {
             })
             .collect();
         let frames: Vec<u32> = (0..n as u32).collect();
-        let out = smooth_corrections(&starts, &fitted, &frames, sigma, 0.0, 0.0).unwrap();
+        let out = smooth_corrections(&starts, &refs(&fitted), &frames, sigma, 0.0, 0.0).unwrap();
         let (mut before, mut after, mut count) = (0.0, 0.0, 0);
         for t in 10..n - 10 {
             let o = out[t].as_ref().unwrap();
@@ -252,7 +256,7 @@ mod tests {
             Some(face.iter().map(|p| [p[0] * (1.0 + a), p[1] * (1.0 + a), p[2] * (1.0 + a)]).collect::<Vec<_>>())
         };
         let fitted = vec![scaled(0.01), None, scaled(0.03)];
-        let out = smooth_corrections(&starts, &fitted, &[0, 1, 2], 1.0, 0.0, 0.0).unwrap();
+        let out = smooth_corrections(&starts, &refs(&fitted), &[0, 1, 2], 1.0, 0.0, 0.0).unwrap();
         assert!(out[1].is_none());
         // Frame 0: weights 1 (itself) and exp(-2) (frame 2); frame 1 is skipped.
         let w = (-2.0f64).exp();
@@ -262,7 +266,7 @@ mod tests {
                 assert!((p[c] - q[c] * (1.0 + want)).abs() < 1e-12);
             }
         }
-        assert_eq!(smooth_corrections(&starts, &fitted, &[0, 1, 2], 0.0, 0.0, 0.0).unwrap(), fitted);
+        assert_eq!(smooth_corrections(&starts, &refs(&fitted), &[0, 1, 2], 0.0, 0.0, 0.0).unwrap(), fitted);
     }
 
     #[test]
@@ -277,7 +281,7 @@ mod tests {
                 Some(face.iter().map(|p| [p[0] + d, p[1], p[2] - d]).collect())
             })
             .collect();
-        let out = smooth_corrections(&starts, &fitted, &[0, 1, 2, 3, 4], 2.0, 0.0, 0.0).unwrap();
+        let out = smooth_corrections(&starts, &refs(&fitted), &[0, 1, 2, 3, 4], 2.0, 0.0, 0.0).unwrap();
         for (o, f) in out.iter().zip(&fitted) {
             for (p, q) in o.as_ref().unwrap().iter().zip(f.as_ref().unwrap()) {
                 assert!((0..3).all(|c| (p[c] - q[c]).abs() < 1e-9));
@@ -318,11 +322,11 @@ mod tests {
             })
             .collect();
         let frames: Vec<u32> = (0..n as u32).collect();
-        let bilateral = smooth_corrections(&starts, &fitted, &frames, 2.0, 0.05, 0.0).unwrap();
-        let plain = smooth_corrections(&starts, &fitted, &frames, 2.0, 0.0, 0.0).unwrap();
+        let bilateral = smooth_corrections(&starts, &refs(&fitted), &frames, 2.0, 0.05, 0.0).unwrap();
+        let plain = smooth_corrections(&starts, &refs(&fitted), &frames, 2.0, 0.0, 0.0).unwrap();
         // The fit's own motion tells the same at vertex 0 (its fitted mesh
         // moved by about 1.1 mm across the jump).
-        let by_fit = smooth_corrections(&starts, &fitted, &frames, 2.0, 0.0, 0.1).unwrap();
+        let by_fit = smooth_corrections(&starts, &refs(&fitted), &frames, 2.0, 0.0, 0.1).unwrap();
         for t in 0..n {
             let (b, p, f) = (bilateral[t].as_ref().unwrap(), plain[t].as_ref().unwrap(), fitted[t].as_ref().unwrap());
             // Vertex 0: the jump's neighbours count for exp(-1 / 0.005) = 0.
@@ -344,11 +348,11 @@ mod tests {
         let face = mesh(5);
         let starts = vec![face.clone(); 2];
         let fitted = vec![Some(face.clone()), Some(face[..10].to_vec())];
-        assert!(smooth_corrections(&starts, &fitted, &[0, 1], 1.0, 0.0, 0.0)
+        assert!(smooth_corrections(&starts, &refs(&fitted), &[0, 1], 1.0, 0.0, 0.0)
             .unwrap_err()
             .contains("10 fitted vertices"));
-        assert!(smooth_corrections(&starts, &fitted[..1], &[0, 1], 1.0, 0.0, 0.0).is_err());
+        assert!(smooth_corrections(&starts, &refs(&fitted[..1]), &[0, 1], 1.0, 0.0, 0.0).is_err());
         let ok = vec![Some(face.clone()), Some(face.clone())];
-        assert!(smooth_corrections(&starts, &ok, &[1, 1], 1.0, 0.0, 0.0).unwrap_err().contains("increasing"));
+        assert!(smooth_corrections(&starts, &refs(&ok), &[1, 1], 1.0, 0.0, 0.0).unwrap_err().contains("increasing"));
     }
 }
