@@ -1,4 +1,4 @@
-//! The coarse deformable face rig: 18 named parameters plus head pose.
+//! The coarse deformable face rig: 20 named parameters plus head pose.
 //!
 //! Every parameter except `jaw_open` is a displacement field on the subject's
 //! base coarse mesh, linear in the parameter: `D_k(i) = g_k(i) d_k(i)`, where
@@ -32,7 +32,7 @@ use crate::track::kernel::TrackError;
 use nalgebra::{Rotation3, Unit, Vector3};
 
 /// Number of expression parameters of the rig.
-pub const NUM_PARAMS: usize = 18;
+pub const NUM_PARAMS: usize = 20;
 /// Number of pose unknowns (rotation increment, translation increment).
 pub const NUM_POSE: usize = 6;
 /// Number of columns of the Jacobian: parameters, then pose.
@@ -98,6 +98,9 @@ pub const PARAMS: [ParamSpec; NUM_PARAMS] = [
     spec!("eye_squint_R", MM, -2.0, 5.0, "mirror of eye_squint_L"),
     spec!("nose_wrinkle", MM, -2.0, 6.0,
         "both nose wings move up and back (0, 0.9, -0.3), one kernel of radius 14 mm at each of nose_alar_left/right; nose, cheeks 0.4, upper lip 0.3; unit at nose_alar_left"),
+    spec!("lip_corner_back_L", MM, -2.0, 10.0,
+        "mouth_corner_left moves back and slightly outward (0.25, 0, -1), the dimpler (FACS AU14, the buccinator); radius 25 mm; mouth corner 1, lips 0.6, left cheek 0.5, jaw 0.3"),
+    spec!("lip_corner_back_R", MM, -2.0, 10.0, "mirror of lip_corner_back_L"),
 ];
 
 /// Index of a parameter by name.
@@ -508,6 +511,25 @@ impl CoarseRig {
                 &|_| d,
                 c,
                 PARAMS[3 + off].name,
+            )?;
+            // Lip corner back (dimpler).
+            let d = Vector3::new(0.25 * s, 0.0, -1.0).normalize();
+            fields[18 + off] = build(
+                &[base[c]],
+                25.0,
+                &mask_of(
+                    &[
+                        ("mouth_corner_L", 1.0),
+                        ("lips_upper", 0.6),
+                        ("lips_lower", 0.6),
+                        ("cheek_L", 0.5),
+                        ("jaw", 0.3),
+                    ],
+                    mirror,
+                ),
+                &|_| d,
+                c,
+                PARAMS[18 + off].name,
             )?;
             // Cheek raise.
             let c = feat(&lr("cheek_left", mirror))?;

@@ -148,6 +148,8 @@ fn main_feature_moves_one_unit() {
         (14, "left_brow_inner"),
         (16, "right_eye_lower_lid_mid"),
         (17, "nose_alar_left"),
+        (18, "mouth_corner_left"),
+        (19, "mouth_corner_right"),
     ];
     for (k, f) in mains {
         let v = m.feature_points.iter().find(|(n, _)| n == f).unwrap().1 as usize;
@@ -168,6 +170,18 @@ fn main_feature_moves_one_unit() {
     let l = m.feature_points.iter().find(|(n, _)| n == "mouth_corner_left").unwrap().1 as usize;
     let rr = m.feature_points.iter().find(|(n, _)| n == "mouth_corner_right").unwrap().1 as usize;
     assert!((a[l][0] + b[rr][0]).abs() < 1e-9 && (a[l][1] - b[rr][1]).abs() < 1e-9);
+    // The dimpler (lip_corner_back) moves its corner back (-Z, model frame) and a
+    // little outward, and its two sides are mirror images too.
+    let mut bl = vec![0.0; NUM_PARAMS];
+    bl[param_index("lip_corner_back_L").unwrap()] = 2.0;
+    let mut br = vec![0.0; NUM_PARAMS];
+    br[param_index("lip_corner_back_R").unwrap()] = 2.0;
+    let a = r.deform_model(&bl).unwrap();
+    let b = r.deform_model(&br).unwrap();
+    let dl = [a[l][0] - base[l][0], a[l][1] - base[l][1], a[l][2] - base[l][2]];
+    assert!(dl[2] < -0.95 * 2.0 && dl[0] > 0.3 && dl[1].abs() < 1e-9, "dimpler moves the corner by {dl:?}");
+    let dr = [b[rr][0] - base[rr][0], b[rr][1] - base[rr][1], b[rr][2] - base[rr][2]];
+    assert!((dl[0] + dr[0]).abs() < 1e-9 && (dl[1] - dr[1]).abs() < 1e-9 && (dl[2] - dr[2]).abs() < 1e-9);
 }
 
 #[test]
