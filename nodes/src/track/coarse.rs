@@ -59,11 +59,11 @@ impl Op for TrackCoarse {
         "Coarse tracking (paper §3): the coarse level of each subject's base mesh becomes a rig of 20 named parameters \
          an animator reads (jaw_open in degrees; lip corner pull, lip stretch, upper-lip raise, lower-lip depress, \
          pucker, cheek raise, inner and outer brow raise, brow lower, eye squint, nose wrinkle, lip corner back (the \
-         dimpler) in mm of their main feature point), each a smooth field over the soft regions, plus the 6-DOF head pose. Every frame is fitted by \
-         Levenberg-Marquardt on robust point-to-plane distances to the frame's scan, starting from the last good frame \
-         with a temporal prior; a frame that cannot be fitted (too few inliers, residual too large, a pose jump) is \
-         flagged `lost`, keeps the last good solution, and the next frame re-acquires (pose first, then everything). \
-         The parameters are the tracker's own, not the synthetic data's ICT shapes."
+         dimpler) in mm of their main feature point), each a smooth field over the soft regions, plus the 6-DOF head \
+         pose. Every frame is fitted by Levenberg-Marquardt on robust point-to-plane distances to the frame's scan, \
+         starting from the last good frame with a temporal prior; a frame that cannot be fitted (too few inliers, \
+         residual too large, a pose jump) is flagged `lost`, keeps the last good solution, and the next frame \
+         re-acquires (pose first, then everything). The parameters are the tracker's own, not the synthetic data's ICT shapes."
     }
     fn version(&self) -> u32 {
         3
