@@ -3,6 +3,9 @@
 //! for a plotting script and a summary on stdout.
 //!
 //! Run: `cargo run --release -p faceflow-nodes --example decode_debug -- CAPTURE SUBJECT FRAME TRUTH.obj OUT [temporal]`
+//! (`FACEFLOW_WEAK=0.2` in the environment turns the cut's hysteresis on at that bound;
+//! `FACEFLOW_SLIDING=1` makes FRAME the sliding window that starts at image FRAME, whose
+//! truth is `frame_{FRAME+1}.obj`). No motion compensation and no hint from other frames.
 //!
 //! The maps below are of fringe set 0; the points and errors are those of the whole
 //! decode (spatial by default, temporal with the last argument).
@@ -66,11 +69,16 @@ fn main() {
     let sub = cap.subjects.iter().find(|s| &s.name == subject).unwrap();
     let rig = &cap.rig;
     let p = rig.patterns_per_block();
-    let first = frame * p;
+    // FACEFLOW_SLIDING=1: FRAME is a sliding window, starting at image FRAME.
+    let first = if std::env::var("FACEFLOW_SLIDING").is_ok() { frame } else { frame * p };
     let imgs: Vec<&[u16]> = (0..p).map(|k| sub.images[first + k].data.as_slice()).collect();
     let mut cfg = DecodeConfig::default();
     if a.get(6).map(|s| s.as_str()) == Some("temporal") {
         cfg.unwrap = faceflow_nodes::fringe::kernel::UnwrapMethod::Temporal;
+    }
+    // FACEFLOW_WEAK: the cut's hysteresis bound (SpatialParams::weak_curvature).
+    if let Ok(v) = std::env::var("FACEFLOW_WEAK") {
+        cfg.spatial.weak_curvature = v.parse().unwrap();
     }
     let dec = Decoder::new(rig, &cfg).unwrap();
     let (w, h) = (rig.camera.width as usize, rig.camera.height as usize);
@@ -91,7 +99,7 @@ fn main() {
         .and_then(|mk0| MarkerSearch::new(&rig.camera, &rig.projector, mk0, rig.fringes[0].period, &cfg.marker));
     for hit in search.iter().flat_map(|s| s.find(&m, &cfg.marker)) {
         let search = search.as_ref().unwrap();
-        let go = search.group_order(&hit, &m, &g, &cfg.marker);
+        let go = search.group_orders(&hit, &m, &g, &cfg.marker);
         println!(
             "  candidate uv ({:.1}, {:.1}) depth {:.1} contrast {:.3} order {:?}",
             hit.camera_uv[0], hit.camera_uv[1], hit.depth, hit.contrast, go

@@ -600,10 +600,11 @@ impl MarkerSearch {
     /// between the nearest group pixels left and right of the dark run (at most 3 pixels
     /// beyond it), or extrapolated from the two nearest pixels of one side when the
     /// other has no group pixel within reach (a cut line of the unwrapper, or a
-    /// dropped island, right beside the arm). The median over the rows of the group most of them touch gives the
+    /// dropped island, right beside the arm); when the two sides lie in different
+    /// groups (a cut line along the arm), each side is extrapolated for its own group. The median over the rows of the group most of them touch gives the
     /// order; the residual is the marker phase minus that median after removing the
     /// order (radians, in [-pi, pi]). `None` when fewer than `min_support` rows give a
-    /// value.
+    /// value. [`group_orders`](Self::group_orders) gives every group the arm touches.
     pub fn group_order(
         &self,
         hit: &MarkerHit,
@@ -611,10 +612,27 @@ impl MarkerSearch {
         groups: &Groups,
         params: &MarkerParams,
     ) -> Option<(u32, i32, f64)> {
+        self.group_orders(hit, map, groups, params).into_iter().next()
+    }
+
+    /// Like [`group_order`](Self::group_order), for every group that at least
+    /// `min_support` rows of the arm touch: the arm is one projector column, so its
+    /// phase is known beside it on whichever surface it falls (a cut line along the arm
+    /// can leave a surface in two groups, one on each side). The group most rows touch
+    /// comes first (ties: lower label), then the others by row count.
+    pub fn group_orders(
+        &self,
+        hit: &MarkerHit,
+        map: &PhaseMap,
+        groups: &Groups,
+        params: &MarkerParams,
+    ) -> Vec<(u32, i32, f64)> {
         let w = groups.width;
-        let c = self.candidates.get(hit.candidate)?;
+        let Some(c) = self.candidates.get(hit.candidate) else {
+            return Vec::new();
+        };
         if !self.fits(map) || groups.label.len() != map.phase.len() {
-            return None;
+            return Vec::new();
         }
         let unwrapped = |p: usize| map.phase[p] as f64 + TAU * groups.order[p] as f64;
         let mut rows: Vec<(u32, f64)> = Vec::new();
@@ -628,43 +646,41 @@ impl MarkerSearch {
                 (groups.label[row + x] != NO_GROUP).then_some(x)
             });
             let right = (1..=3).map(|d| xr + d).filter(|&x| x < w).find(|&x| groups.label[row + x] != NO_GROUP);
-            let (il, ir) = match (left, right) {
-                (Some(il), Some(ir)) => (il, ir),
-                // One side only (the other lies in a cut line or a dropped island within
-                // reach): extrapolate from its two nearest pixels, if both are grouped.
-                (Some(il), None) if il > 0 => (il - 1, il),
-                (None, Some(ir)) if ir + 1 < w => (ir, ir + 1),
-                _ => continue,
+            // One side only (the other lies in a cut line or a dropped island within
+            // reach), or the two sides in different groups (a cut line along the arm):
+            // extrapolate each side from its two nearest pixels, if both are grouped.
+            let one_sided = |x: usize| if x == 0 { None } else { Some((x - 1, x)) };
+            let pairs: [Option<(usize, usize)>; 2] = match (left, right) {
+                (Some(il), Some(ir)) if groups.label[row + il] == groups.label[row + ir] => [Some((il, ir)), None],
+                (l, r) => [l.and_then(one_sided), r.filter(|&x| x + 1 < w).map(|x| (x, x + 1))],
             };
-            let (pl, pr) = (row + il, row + ir);
-            if groups.label[pl] != groups.label[pr] || groups.label[pl] == NO_GROUP {
+            for (il, ir) in pairs.into_iter().flatten() {
+                let (pl, pr) = (row + il, row + ir);
+                if groups.label[pl] != groups.label[pr] || groups.label[pl] == NO_GROUP {
+                    continue;
+                }
+                let (fl, fr) = (unwrapped(pl), unwrapped(pr));
+                rows.push((groups.label[pl], fl + (fr - fl) * (xa - il as f64) / (ir - il) as f64));
+            }
+        }
+        // Per group, the median of its rows' values.
+        rows.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
+        let mut out: Vec<(usize, u32, i32, f64)> = Vec::new();
+        for chunk in rows.chunk_by(|a, b| a.0 == b.0) {
+            let n = chunk.len();
+            if n < params.min_support.max(1) {
                 continue;
             }
-            let (fl, fr) = (unwrapped(pl), unwrapped(pr));
-            rows.push((groups.label[pl], fl + (fr - fl) * (xa - il as f64) / (ir - il) as f64));
-        }
-        // The group most rows touch (ties: lower label).
-        let mut labels: Vec<u32> = rows.iter().map(|r| r.0).collect();
-        labels.sort_unstable();
-        let mut best: Option<(usize, u32)> = None;
-        for chunk in labels.chunk_by(|a, b| a == b) {
-            if best.is_none_or(|(n, _)| chunk.len() > n) {
-                best = Some((chunk.len(), chunk[0]));
+            let med = if n % 2 == 1 { chunk[n / 2].1 } else { 0.5 * (chunk[n / 2 - 1].1 + chunk[n / 2].1) };
+            let k = ((self.centre_phase() - med) / TAU).round();
+            if !k.is_finite() || k.abs() > 1e7 {
+                continue;
             }
+            out.push((n, chunk[0].0, k as i32, self.centre_phase() - med - TAU * k));
         }
-        let (n, label) = best?;
-        if n < params.min_support.max(1) {
-            return None;
-        }
-        let mut vals: Vec<f64> = rows.iter().filter(|r| r.0 == label).map(|r| r.1).collect();
-        vals.sort_by(|a, b| a.total_cmp(b));
-        let med = if n % 2 == 1 { vals[n / 2] } else { 0.5 * (vals[n / 2 - 1] + vals[n / 2]) };
-        let k = ((self.centre_phase() - med) / TAU).round();
-        if !k.is_finite() || k.abs() > 1e7 {
-            return None;
-        }
-        let residual = self.centre_phase() - med - TAU * k;
-        Some((label, k as i32, residual))
+        // Most rows first; the sort is stable, so ties keep the lower label first.
+        out.sort_by_key(|&(n, ..)| std::cmp::Reverse(n));
+        out.into_iter().map(|(_, label, k, residual)| (label, k, residual)).collect()
     }
 }
 

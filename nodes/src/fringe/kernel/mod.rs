@@ -203,7 +203,8 @@ pub struct DecodeStats {
     pub valid_pixels: usize,
     /// Spatial groups (after dropping those below `min_group_size`).
     pub groups: usize,
-    /// Groups whose order came from the marker (0 or 1).
+    /// Groups whose order came from the marker (0 when it was not found; more than 1
+    /// when its arm touches several groups that agree with it).
     pub groups_marker: usize,
     /// Groups whose order came from the working-distance prior.
     pub groups_prior: usize,
@@ -695,22 +696,27 @@ impl Decoder {
         let mut offset: Vec<Option<i32>> = vec![None; g.sizes.len()];
         let set = &self.rig.fringes[s];
         if let Some(search) = &self.search[s] {
-            // The first candidate whose group phase agrees with the marker's: `(label,
-            // order, hit)`.
+            // The first candidate whose group phase agrees with the marker's (in the
+            // group most of its arm's rows touch): `(orders, hit)`, with the orders of
+            // every group beside the arm that agrees too.
+            let max_res = self.cfg.marker.max_phase_residual;
             let accept = |hits: Vec<MarkerHit>| {
                 hits.into_iter().find_map(|mut hit| {
-                    let (label, k, residual) = search.group_order(&hit, m, &g, &self.cfg.marker)?;
+                    let orders = search.group_orders(&hit, m, &g, &self.cfg.marker);
+                    let &(_, _, residual) = orders.first()?;
                     hit.phase_residual = residual;
-                    (residual.abs() <= self.cfg.marker.max_phase_residual).then_some((label, k, hit))
+                    (residual.abs() <= max_res).then_some((orders, hit))
                 })
             };
             // Best score first along the epipolar line; then, with a hint, nearest first
             // on the vertical arms alone.
             let accepted = accept(search.find(m, &self.cfg.marker))
                 .or_else(|| hint.and_then(|h| accept(search.find_near(m, &self.cfg.marker, h))));
-            if let Some((label, k, hit)) = accepted {
-                offset[label as usize] = Some(k);
-                stats.groups_marker = 1;
+            if let Some((orders, hit)) = accepted {
+                for (label, k, _) in orders.into_iter().filter(|o| o.2.abs() <= max_res) {
+                    offset[label as usize] = Some(k);
+                    stats.groups_marker += 1;
+                }
                 stats.marker = Some(hit);
             }
         }

@@ -94,16 +94,17 @@ pub struct SpatialParams {
     /// can be reached from one side only, and growing through it carried that side's
     /// order onto the other surface (acquire.toml, spatial: 3-5 points over 1 mm, up to
     /// 1.4 mm, at s1's nostril, when they grew back, even only one pixel deep or only
-    /// from two agreeing neighbours). Off by default (equal to `max_curvature`, since
-    /// fringe.decode v16). At 0.2 (v15's default) acquire.toml's 60 spatial frames have
-    /// no point over 1 mm: the neck is cut off on every frame of s1 (on 2 of 20 without
-    /// it) and of s2 (whose neck joined at the right order by chance). But the cross is
-    /// then not found on 3 of s2's 20 frames and 1 of s3's, which lose all their
-    /// points. Why is not established: the cross is found on those frames without the
-    /// hysteresis, and neither looking 6 pixels beside its arms instead of 3 nor keeping
-    /// the hysteresis away from the mask's border restored them. 0.15 cuts more
-    /// and lets 1-2 points over 1 mm through. A value >= `max_curvature` turns the
-    /// hysteresis off.
+    /// from two agreeing neighbours). Default 0.2 (v15; off in v16, on again since
+    /// fringe.decode v17). On acquire.toml's 60 spatial frames it leaves no point over
+    /// 1 mm: the neck is cut off on every frame of s1 (on 2 of 20 without it) and of s2
+    /// (whose neck joined at the right order by chance). In v15-v16 the cross was then
+    /// not found on 3 of s2's 20 frames and 1 of s3's: the cross's own shading kinks
+    /// the phase beside its arms, the hysteresis drew a cut line along the vertical arm,
+    /// and the marker's order went to the small group on one side only (or to none, the
+    /// two sides disagreeing on every row). Since v17 every group the arm touches gets
+    /// its order from it ([`MarkerSearch::group_orders`](super::absolute::MarkerSearch::group_orders)).
+    /// 0.15 cuts more and lets 1-2 points over 1 mm through. A value >=
+    /// `max_curvature` turns the hysteresis off.
     pub weak_curvature: f32,
     /// Precision of the reliability sort: edges are ordered by the top `key_bits` bits
     /// of their `f32` reliability (1..=32), ties in raster order. Default 12 (since
@@ -118,7 +119,7 @@ pub struct SpatialParams {
 
 impl Default for SpatialParams {
     fn default() -> Self {
-        SpatialParams { min_group_size: 50, max_phase_step: 2.0, max_curvature: 0.4, weak_curvature: 0.4, key_bits: 12 }
+        SpatialParams { min_group_size: 50, max_phase_step: 2.0, max_curvature: 0.4, weak_curvature: 0.2, key_bits: 12 }
     }
 }
 
@@ -984,9 +985,11 @@ mod tests {
         let mask: Vec<bool> =
             (0..w * h).map(|p| (1..w - 1).contains(&(p % w)) && (1..h - 1).contains(&(p / w))).collect();
         let (top, bottom) = (5 * w + 30, 35 * w + 30);
-        let joined = unwrap_spatial(&phase, &mask, w, h, &SpatialParams::default()).unwrap();
+        let off = SpatialParams { weak_curvature: 0.4, ..SpatialParams::default() };
+        let joined = unwrap_spatial(&phase, &mask, w, h, &off).unwrap();
         assert_eq!(joined.label[top], joined.label[bottom], "without the hysteresis the gap joins them");
-        let on = SpatialParams { weak_curvature: 0.2, ..SpatialParams::default() };
+        let on = SpatialParams::default();
+        assert_eq!(on.weak_curvature, 0.2);
         let g = unwrap_spatial(&phase, &mask, w, h, &on).unwrap();
         assert_ne!(g.label[top], NO_GROUP);
         assert_ne!(g.label[top], g.label[bottom], "the weak stretch of the edge is cut too");

@@ -514,13 +514,9 @@ fn the_row_by_row_temporal_decode_equals_the_whole_frame_definition() {
     assert!(out.points == expected, "points differ from the definition");
 }
 
-/// The marker's group phase is read across the vertical arm's dark run; where the
-/// pixels on one side within reach have no group (a cut line of the unwrapper, or a
-/// dropped island, right beside the arm), it is extrapolated from the other side. With
-/// every pixel right of the arm taken out of the groups, the order is the same and the
-/// residual stays small.
-#[test]
-fn the_marker_phase_is_read_from_one_side_of_the_arm_when_the_other_has_no_group() {
+/// The noisy sphere's first frame with the default decoder: its phase map, spatial
+/// groups, marker search, the cross found and the config.
+fn sphere_cross() -> (PhaseMap, Groups, MarkerSearch, MarkerHit, DecodeConfig) {
     let rig = Rig::default_synthetic();
     let ims = noisy_sphere_images(&rig, 3);
     let cfg = DecodeConfig::default();
@@ -537,6 +533,18 @@ fn the_marker_phase_is_read_from_one_side_of_the_arm_when_the_other_has_no_group
     )
     .unwrap();
     let hit = search.find(&m, &cfg.marker).into_iter().next().expect("the cross is found");
+    (m, g, search, hit, cfg)
+}
+
+/// The marker's group phase is read across the vertical arm's dark run; where the
+/// pixels on one side within reach have no group (a cut line of the unwrapper, or a
+/// dropped island, right beside the arm), it is extrapolated from the other side. With
+/// every pixel right of the arm taken out of the groups, the order is the same and the
+/// residual stays small.
+#[test]
+fn the_marker_phase_is_read_from_one_side_of_the_arm_when_the_other_has_no_group() {
+    let (m, g, search, hit, cfg) = sphere_cross();
+    let (w, h) = (g.width, g.height);
     let (label, order, residual) = search.group_order(&hit, &m, &g, &cfg.marker).expect("both sides");
     assert!(residual.abs() < 0.3, "residual {residual}");
     for side in [1.0, -1.0] {
@@ -549,6 +557,38 @@ fn the_marker_phase_is_read_from_one_side_of_the_arm_when_the_other_has_no_group
         let (l, k, r) = search.group_order(&hit, &m, &one, &cfg.marker).expect("one side");
         assert_eq!((l, k), (label, order), "side {side}");
         assert!(r.abs() < 0.3, "side {side}: residual {r} (both sides {residual})");
+    }
+}
+
+/// A cut line along the vertical arm (the spatial unwrapper's cut hysteresis can draw
+/// one where the cross's own shading kinks the phase) leaves the surface in two
+/// groups, one on each side, whose relative orders need not agree. The arm is one
+/// projector column, so each side's group gets its own order from it: with the right
+/// side relabelled as a new group whose relative order is 3 periods higher, both
+/// groups come back, the right one 3 lower, each with a small residual.
+#[test]
+fn a_cut_along_the_arm_gives_each_side_s_group_its_own_order() {
+    let (m, g, search, hit, cfg) = sphere_cross();
+    let (w, h) = (g.width, g.height);
+    let (label, order, _) = search.group_order(&hit, &m, &g, &cfg.marker).expect("uncut");
+    let mut cut = g.clone();
+    let new = cut.sizes.len() as u32;
+    cut.sizes.push(0);
+    for p in 0..w * h {
+        if cut.label[p] == label && (p % w) as f64 > hit.camera_uv[0] {
+            cut.label[p] = new;
+            cut.order[p] += 3;
+            cut.sizes[label as usize] -= 1;
+            cut.sizes[new as usize] += 1;
+        }
+    }
+    let mut orders = search.group_orders(&hit, &m, &cut, &cfg.marker);
+    orders.sort_by_key(|o| o.0);
+    assert_eq!(orders.len(), 2, "{orders:?}");
+    assert_eq!((orders[0].0, orders[0].1), (label, order), "{orders:?}");
+    assert_eq!((orders[1].0, orders[1].1), (new, order - 3), "{orders:?}");
+    for (l, _, r) in &orders {
+        assert!(r.abs() < 0.3, "group {l}: residual {r}");
     }
 }
 
