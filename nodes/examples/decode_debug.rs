@@ -5,7 +5,8 @@
 //! Run: `cargo run --release -p faceflow-nodes --example decode_debug -- CAPTURE SUBJECT FRAME TRUTH.obj OUT [temporal]`
 //! (`FACEFLOW_WEAK=0.2` in the environment turns the cut's hysteresis on at that bound;
 //! `FACEFLOW_SLIDING=1` makes FRAME the sliding window that starts at image FRAME, whose
-//! truth is `frame_{FRAME+1}.obj`). No motion compensation and no hint from other frames.
+//! truth is `frame_{FRAME+1}.obj`; `FACEFLOW_RATE=1` compensates the motion as the op
+//! does). No hint from other frames.
 //!
 //! The maps below are of fringe set 0; the points and errors are those of the whole
 //! decode (spatial by default, temporal with the last argument).
@@ -82,7 +83,22 @@ fn main() {
     }
     let dec = Decoder::new(rig, &cfg).unwrap();
     let (w, h) = (rig.camera.width as usize, rig.camera.height as usize);
-    let m = dec.set_phase(&imgs, first, 0).unwrap();
+    // FACEFLOW_RATE=1: motion compensation as the op does it, the phase rate between
+    // the windows P images before and after (one-sided at the ends).
+    let rate = std::env::var("FACEFLOW_RATE").is_ok().then(|| {
+        let n = sub.images.len();
+        let win = |f: usize| {
+            let im: Vec<&[u16]> = (0..p).map(|k| sub.images[f + k].data.as_slice()).collect();
+            dec.window_phase(&im, f).unwrap()
+        };
+        let before = if first >= p { win(first - p) } else { win(first) };
+        let after = if first + 2 * p <= n { win(first + p) } else { win(first) };
+        dec.phase_rate_between(&before, &after).unwrap()
+    });
+    let m = match &rate {
+        Some(r) => dec.compensated_phase(&imgs, first, r).unwrap(),
+        None => dec.set_phase(&imgs, first, 0).unwrap(),
+    };
     let gamma: Vec<f32> = (0..w * h).map(|i| m.gamma(i)).collect();
     write(&out.join("gamma.f32"), &gamma);
     write(&out.join("offset.f32"), &m.offset);
@@ -92,7 +108,7 @@ fn main() {
     let g = unwrap_spatial(&m.phase, &m.mask, w, h, &cfg.spatial).unwrap();
     write(&out.join("label.u32"), &g.label);
     write(&out.join("relorder.i32"), &g.order);
-    let d = dec.decode(&imgs, first).unwrap();
+    let d = dec.decode_with(&imgs, first, None, rate.as_deref()).unwrap();
     let search = rig.fringes[0]
         .marker
         .as_ref()

@@ -538,6 +538,26 @@ impl Decoder {
         self.phase_of(images, first_image, s)
     }
 
+    /// [`set_phase`](Self::set_phase) of the triangulated set with the motion
+    /// compensation [`decode_with`](Self::decode_with) applies for `rate` (the phase a
+    /// decode unwraps; for diagnostics). Without compensation (`max_phase_rate` 0) it
+    /// is the plain phase.
+    pub fn compensated_phase<T: Sample>(
+        &self,
+        images: &[&[T]],
+        first_image: usize,
+        rate: &[f32],
+    ) -> Result<PhaseMap, DecodeError> {
+        self.check(images)?;
+        phase::check_raster("phase rate", rate.len(), self.tri.width, self.tri.height)?;
+        let s = self.triangulated_set();
+        let mut m = self.phase_of(images, first_image, s)?;
+        if let Some(table) = self.motion_table(first_image) {
+            self.compensate(&mut m, images, first_image, s, table, rate);
+        }
+        Ok(m)
+    }
+
     fn check<T: Sample>(&self, images: &[&[T]]) -> Result<(), DecodeError> {
         let p = self.patterns();
         if images.len() != p {

@@ -772,3 +772,27 @@ fn a_phase_rate_of_the_wrong_size_or_order_is_an_error() {
     let r = dec.phase_rate((&a, 0), (&b, 3)).unwrap();
     assert!(r.iter().all(|x| x.abs() < 0.05), "max {}", r.iter().fold(0f32, |m, x| m.max(x.abs())));
 }
+
+/// The compensated phase (for diagnostics) at zero phase rate is the plain N-step
+/// phase, up to the table's rounding; a rate raster of the wrong size is an error.
+#[test]
+fn the_compensated_phase_at_zero_rate_is_the_plain_phase() {
+    let rig = Rig::default_synthetic();
+    let ims = noisy_sphere_images(&rig, 3);
+    let dec = Decoder::new(&rig, &DecodeConfig::default()).unwrap();
+    let n = (rig.camera.width * rig.camera.height) as usize;
+    let plain = dec.set_phase(&refs(&ims), 0, 0).unwrap();
+    let comp = dec.compensated_phase(&refs(&ims), 0, &vec![0.0; n]).unwrap();
+    assert_eq!(plain.mask, comp.mask);
+    let valid = plain.mask.iter().filter(|&&b| b).count();
+    assert!(valid > 100_000, "{valid} valid pixels");
+    let worst = (0..n)
+        .filter(|&i| plain.mask[i])
+        .map(|i| {
+            let d = (comp.phase[i] - plain.phase[i]) as f64;
+            (d - std::f64::consts::TAU * (d / std::f64::consts::TAU).round()).abs()
+        })
+        .fold(0.0, f64::max);
+    assert!(worst < 1e-4, "largest difference {worst} rad");
+    assert!(dec.compensated_phase(&refs(&ims), 0, &vec![0.0; n - 1]).is_err());
+}
