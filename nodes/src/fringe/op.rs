@@ -27,7 +27,7 @@ impl Op for FringeDecode {
          120 Hz). Colour from the texture image when `textures` is connected. No NaN or infinite coordinate leaves."
     }
     fn version(&self) -> u32 {
-        17
+        18
     }
     fn params(&self) -> Vec<ParamDecl> {
         let d = DecodeConfig::default();

@@ -619,7 +619,8 @@ impl MarkerSearch {
     /// `min_support` rows of the arm touch: the arm is one projector column, so its
     /// phase is known beside it on whichever surface it falls (a cut line along the arm
     /// can leave a surface in two groups, one on each side). The group most rows touch
-    /// comes first (ties: lower label), then the others by row count.
+    /// comes first (ties: lower label), then the others by row count; a decode places
+    /// them as [`placed_groups`] says.
     pub fn group_orders(
         &self,
         hit: &MarkerHit,
@@ -682,6 +683,28 @@ impl MarkerSearch {
         out.sort_by_key(|&(n, ..)| std::cmp::Reverse(n));
         out.into_iter().map(|(_, label, k, residual)| (label, k, residual)).collect()
     }
+}
+
+/// The groups a cross places, from [`MarkerSearch::group_orders`]'s list: `(label,
+/// order)`. The first (the group most of the arm's rows touch) when its residual is
+/// within `max_residual`, and each other whose residual is too and differs from the
+/// first's by at most half of it: every group beside the arm sees the same arm, so
+/// their residuals agree (within 0.09 rad on acquire.toml's frames where two groups
+/// are placed), while a group whose phase beside the arm belongs to another surface
+/// (an occluding edge along the arm) has an unrelated one. Empty when the first fails.
+pub fn placed_groups(orders: &[(u32, i32, f64)], max_residual: f64) -> Vec<(u32, i32)> {
+    let Some(&(_, _, first)) = orders.first() else {
+        return Vec::new();
+    };
+    // NaN residuals fail too.
+    if first.is_nan() || first.abs() > max_residual {
+        return Vec::new();
+    }
+    orders
+        .iter()
+        .filter(|o| o.2.abs() <= max_residual && (o.2 - first).abs() <= 0.5 * max_residual)
+        .map(|o| (o.0, o.1))
+        .collect()
 }
 
 /// Order offset of `label` from the working-distance prior (see the module docs), or

@@ -717,23 +717,22 @@ impl Decoder {
         let set = &self.rig.fringes[s];
         if let Some(search) = &self.search[s] {
             // The first candidate whose group phase agrees with the marker's (in the
-            // group most of its arm's rows touch): `(orders, hit)`, with the orders of
-            // every group beside the arm that agrees too.
-            let max_res = self.cfg.marker.max_phase_residual;
+            // group most of its arm's rows touch): `(placed, hit)`, with the orders of
+            // every group beside the arm that agrees too (`absolute::placed_groups`).
             let accept = |hits: Vec<MarkerHit>| {
                 hits.into_iter().find_map(|mut hit| {
                     let orders = search.group_orders(&hit, m, &g, &self.cfg.marker);
-                    let &(_, _, residual) = orders.first()?;
-                    hit.phase_residual = residual;
-                    (residual.abs() <= max_res).then_some((orders, hit))
+                    hit.phase_residual = orders.first()?.2;
+                    let placed = absolute::placed_groups(&orders, self.cfg.marker.max_phase_residual);
+                    (!placed.is_empty()).then_some((placed, hit))
                 })
             };
             // Best score first along the epipolar line; then, with a hint, nearest first
             // on the vertical arms alone.
             let accepted = accept(search.find(m, &self.cfg.marker))
                 .or_else(|| hint.and_then(|h| accept(search.find_near(m, &self.cfg.marker, h))));
-            if let Some((orders, hit)) = accepted {
-                for (label, k, _) in orders.into_iter().filter(|o| o.2.abs() <= max_res) {
+            if let Some((placed, hit)) = accepted {
+                for (label, k) in placed {
                     offset[label as usize] = Some(k);
                     stats.groups_marker += 1;
                 }

@@ -796,3 +796,21 @@ fn the_compensated_phase_at_zero_rate_is_the_plain_phase() {
     assert!(worst < 1e-4, "largest difference {worst} rad");
     assert!(dec.compensated_phase(&refs(&ims), 0, &vec![0.0; n - 1]).is_err());
 }
+
+/// Which groups a cross places: the first (most rows) when its residual is within the
+/// bound, and the others whose residual is within it too and within half of it from
+/// the first's; nothing when the first fails, whatever the others.
+#[test]
+fn the_cross_places_the_groups_whose_residual_agrees_with_the_first_s() {
+    let max = 0.6;
+    assert_eq!(absolute::placed_groups(&[], max), vec![]);
+    // acquire.toml, s2 frame 15 (both placed).
+    assert_eq!(absolute::placed_groups(&[(4, 22, -0.069), (0, 20, -0.157)], max), vec![(4, 22), (0, 20)]);
+    // Within the bound, but 0.5 rad from the first's: another surface's phase.
+    assert_eq!(absolute::placed_groups(&[(0, 20, -0.1), (3, 18, 0.4), (5, 7, -0.35)], max), vec![(0, 20), (5, 7)]);
+    // Over the bound, though close to the first's.
+    assert_eq!(absolute::placed_groups(&[(0, 20, 0.55), (3, 18, 0.65)], max), vec![(0, 20)]);
+    // The first fails: nothing, even where another would pass.
+    assert_eq!(absolute::placed_groups(&[(0, 20, 0.7), (3, 18, 0.1)], max), vec![]);
+    assert_eq!(absolute::placed_groups(&[(0, 20, f64::NAN), (3, 18, 0.1)], max), vec![]);
+}
