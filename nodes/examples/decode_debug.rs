@@ -86,14 +86,10 @@ fn main() {
     // FACEFLOW_RATE=1: motion compensation as the op does it, the phase rate between
     // the windows P images before and after (one-sided at the ends).
     let rate = std::env::var("FACEFLOW_RATE").is_ok().then(|| {
-        let n = sub.images.len();
-        let win = |f: usize| {
-            let im: Vec<&[u16]> = (0..p).map(|k| sub.images[f + k].data.as_slice()).collect();
-            dec.window_phase(&im, f).unwrap()
-        };
-        let before = if first >= p { win(first - p) } else { win(first) };
-        let after = if first + 2 * p <= n { win(first + p) } else { win(first) };
-        dec.phase_rate_between(&before, &after).unwrap()
+        let win = |f: usize| -> Vec<&[u16]> { (0..p).map(|k| sub.images[f + k].data.as_slice()).collect() };
+        let before = first.checked_sub(p).unwrap_or(first);
+        let after = if first + 2 * p <= sub.images.len() { first + p } else { first };
+        dec.phase_rate((&win(before), before), (&win(after), after)).unwrap()
     });
     let m = match &rate {
         Some(r) => dec.compensated_phase(&imgs, first, r).unwrap(),

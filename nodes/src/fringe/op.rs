@@ -161,8 +161,7 @@ impl Op for FringeDecode {
             // Motion compensation: each window's phase once, then each window's phase
             // velocity from the windows P images before and after it (the same pattern
             // rotation), or from itself at either end of the sequence.
-            let max_rate = p.f64("max_phase_rate")? as f32;
-            let phases: Vec<super::kernel::WindowPhase> = if max_rate > 0.0 && starts.len() > 1 {
+            let phases: Vec<super::kernel::WindowPhase> = if cfg.max_phase_rate > 0.0 && starts.len() > 1 {
                 starts
                     .par_iter()
                     .map(|&s| dec.window_phase(&window(s), s).map_err(|e| failed(s, e)))

@@ -532,6 +532,22 @@ impl Decoder {
         });
     }
 
+    /// N-step analysis of set `s`, compensated for the motion when `motion` (a rate and
+    /// its table) is given.
+    fn phase_at_instant<T: Sample>(
+        &self,
+        images: &[&[T]],
+        first_image: usize,
+        s: usize,
+        motion: Option<(&[f32], &MotionTable)>,
+    ) -> Result<PhaseMap, DecodeError> {
+        let mut m = self.phase_of(images, first_image, s)?;
+        if let Some((r, table)) = motion {
+            self.compensate(&mut m, images, first_image, s, table, r);
+        }
+        Ok(m)
+    }
+
     /// N-step analysis of set `s` of a window starting at image `first_image`.
     pub fn set_phase<T: Sample>(&self, images: &[&[T]], first_image: usize, s: usize) -> Result<PhaseMap, DecodeError> {
         self.check(images)?;
@@ -550,12 +566,8 @@ impl Decoder {
     ) -> Result<PhaseMap, DecodeError> {
         self.check(images)?;
         phase::check_raster("phase rate", rate.len(), self.tri.width, self.tri.height)?;
-        let s = self.triangulated_set();
-        let mut m = self.phase_of(images, first_image, s)?;
-        if let Some(table) = self.motion_table(first_image) {
-            self.compensate(&mut m, images, first_image, s, table, rate);
-        }
-        Ok(m)
+        let motion = self.motion_table(first_image).map(|t| (rate, t));
+        self.phase_at_instant(images, first_image, self.triangulated_set(), motion)
     }
 
     fn check<T: Sample>(&self, images: &[&[T]]) -> Result<(), DecodeError> {
@@ -636,10 +648,7 @@ impl Decoder {
         let (fine, order, valid) = match self.cfg.unwrap {
             UnwrapMethod::Spatial => {
                 let s = self.spatial_set;
-                let mut m = self.phase_of(images, first_image, s)?;
-                if let Some((r, table)) = motion {
-                    self.compensate(&mut m, images, first_image, s, table, r);
-                }
+                let m = self.phase_at_instant(images, first_image, s, motion)?;
                 stats.valid_pixels = m.mask.iter().filter(|&&b| b).count();
                 let (order, valid) = self.spatial_absolute(&m, s, hint, &mut stats)?;
                 (m, order, valid)
@@ -649,11 +658,13 @@ impl Decoder {
                 return Ok(Decoded { points, stats });
             }
             UnwrapMethod::Temporal => {
-                let mut maps: Vec<PhaseMap> =
-                    self.by_period.iter().map(|&s| self.phase_of(images, first_image, s)).collect::<Result<_, _>>()?;
-                if let (Some((r, table)), Some(fine)) = (motion, maps.last_mut()) {
-                    self.compensate(fine, images, first_image, self.triangulated_set(), table, r);
-                }
+                // Only the triangulated (finest, last) set is compensated.
+                let fine_set = self.triangulated_set();
+                let maps: Vec<PhaseMap> = self
+                    .by_period
+                    .iter()
+                    .map(|&s| self.phase_at_instant(images, first_image, s, motion.filter(|_| s == fine_set)))
+                    .collect::<Result<_, _>>()?;
                 // Valid in every set, with offsets that agree with the coarsest set's.
                 let mut mask: Vec<bool> = maps[0].mask.clone();
                 for m in &maps[1..] {

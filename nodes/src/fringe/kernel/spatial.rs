@@ -961,9 +961,10 @@ mod tests {
         assert_eq!(cut, 2 * h + (w - 2), "cut pixels");
     }
 
-    /// A one-pixel spike kinks the phase at the pixel and its eight neighbours; the
-    /// group grows back into all nine, at the right order: the neighbours in a first
-    /// pass, the spike (all of whose neighbours were cut) in a second.
+    /// Two surfaces meet along a row with their fringes lined up; the kink there is
+    /// strong on one half of the edge and weak on the other. The cut alone leaves the
+    /// weak half open and the two join; with the hysteresis the weak half is cut too, its
+    /// pixels stay out of the groups, and the top surface is whole and exactly unwrapped.
     #[test]
     fn the_cut_s_hysteresis_closes_the_gap_of_an_occluding_edge() {
         // Rows 0-19 a surface, rows 20-39 another that meets it along row 19 with its
@@ -1007,6 +1008,9 @@ mod tests {
         assert!(whole >= 17 * (w - 2), "{whole} of the top surface's {} pixels", 18 * (w - 2));
     }
 
+    /// A one-pixel spike kinks the phase at the pixel and its eight neighbours; the
+    /// group grows back into all nine, at the right order: the neighbours in a first
+    /// pass, the spike (all of whose neighbours were cut) in a second.
     #[test]
     fn groups_grow_back_into_cut_pixels_next_to_one_group_only() {
         let (w, h) = (40, 30);
