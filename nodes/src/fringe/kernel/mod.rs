@@ -17,17 +17,18 @@
 //! When every pixel's order follows from its own phases (temporal, with a coarsest set
 //! that covers the projector), the three steps run a row at a time instead of over
 //! whole-frame maps (`rows.rs`); the points are the same bit for bit. The per-pixel passes
-//! are branch-free loops over rows, compiled for the baseline and for AVX2 and picked at
-//! run time by `simd_dispatch!`, with the same bits either way.
+//! are branch-free loops over rows, compiled for the baseline, for AVX2 and for AVX-512
+//! and picked at run time by `simd_dispatch!`, with the same bits whichever runs.
 //!
 //! Windows: a 3-D frame starting at camera image `s` uses images `s .. s+P`; image
 //! `s+m` shows pattern `(s+m) mod P`. Block mode uses `s = f P`, sliding mode `s = f`
 //! (the paper's 120 Hz mode); [`Decoder::decode`] takes `s` and undoes the rotation.
 
 /// Defines `fn $name(args) -> ret` that runs `$imp(args)` (an `#[inline(always)]`
-/// function, so that its loops are compiled into the caller) from an AVX2 build when the
-/// CPU has it, picked at run time, else from the baseline build. Only the vector width
-/// differs: the same IEEE operations in the same order, so the same bits (see
+/// function, so that its loops are compiled into the caller) from an AVX-512 build when
+/// the CPU has it (F, BW, VL and DQ), else from an AVX2 build when it has that, else from
+/// the baseline build, picked at run time and capped by [`simd::cap`]. Only the vector
+/// width differs: the same IEEE operations in the same order, so the same bits (see
 /// ARCHITECTURE.md).
 macro_rules! simd_dispatch {
     ($(#[$m:meta])* $vis:vis fn $name:ident $(<$($g:ident : $b:path),*>)? ($($arg:ident : $ty:ty),* $(,)?) $(-> $ret:ty)? => $imp:path) => {
@@ -36,12 +37,27 @@ macro_rules! simd_dispatch {
         $vis fn $name $(<$($g: $b),*>)? ($($arg: $ty),*) $(-> $ret)? {
             #[cfg(target_arch = "x86_64")]
             {
+                #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn avx512 $(<$($g: $b),*>)? ($($arg: $ty),*) $(-> $ret)? {
+                    $imp($($arg),*)
+                }
                 #[target_feature(enable = "avx2")]
                 #[allow(clippy::too_many_arguments)]
                 unsafe fn avx2 $(<$($g: $b),*>)? ($($arg: $ty),*) $(-> $ret)? {
                     $imp($($arg),*)
                 }
-                if std::arch::is_x86_feature_detected!("avx2") {
+                let cap = $crate::fringe::kernel::simd::cap();
+                if cap >= $crate::fringe::kernel::simd::Level::Avx512
+                    && std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                    && std::arch::is_x86_feature_detected!("avx512dq")
+                {
+                    // SAFETY: the CPU has these AVX-512 subsets (checked just above).
+                    return unsafe { avx512($($arg),*) };
+                }
+                if cap >= $crate::fringe::kernel::simd::Level::Avx2 && std::arch::is_x86_feature_detected!("avx2") {
                     // SAFETY: the CPU has AVX2 (checked just above).
                     return unsafe { avx2($($arg),*) };
                 }
@@ -49,6 +65,44 @@ macro_rules! simd_dispatch {
             $imp($($arg),*)
         }
     };
+}
+
+/// Which build of the `simd_dispatch!` kernels runs.
+pub mod simd {
+    use std::cell::Cell;
+
+    /// A build of the dispatched kernels, narrowest first.
+    #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+    pub enum Level {
+        /// The x86-64 baseline (SSE2), or the only build on other targets.
+        Portable,
+        Avx2,
+        Avx512,
+    }
+
+    thread_local! {
+        static CAP: Cell<Level> = const { Cell::new(Level::Avx512) };
+    }
+
+    /// The widest build a dispatcher may pick on the calling thread (the CPU may allow
+    /// less). [`Level::Avx512`] unless [`with_cap`] lowers it.
+    pub fn cap() -> Level {
+        CAP.with(Cell::get)
+    }
+
+    /// Runs `f` with the dispatchers it calls on this thread (not those that run on
+    /// the rayon workers it hands work to) capped at `level`: how tests run every build
+    /// the CPU has on the same input.
+    pub fn with_cap<R>(level: Level, f: impl FnOnce() -> R) -> R {
+        struct Restore(Level);
+        impl Drop for Restore {
+            fn drop(&mut self) {
+                CAP.with(|c| c.set(self.0));
+            }
+        }
+        let _restore = Restore(CAP.with(|c| c.replace(level)));
+        f()
+    }
 }
 
 pub mod absolute;
@@ -439,8 +493,21 @@ impl Decoder {
     /// sequence decoder computes it once per window and gives it to both neighbours.
     pub fn window_phase<T: Sample>(&self, images: &[&[T]], first_image: usize) -> Result<WindowPhase, DecodeError> {
         self.check(images)?;
-        let m = self.phase_of(images, first_image, self.triangulated_set())?;
-        let phase = m.phase.iter().zip(&m.mask).map(|(&p, &ok)| if ok { p } else { f32::NAN }).collect();
+        let s = self.triangulated_set();
+        let steps = self.steps_of(images, first_image, s);
+        let w = self.tri.width.max(1);
+        let mut phase = vec![0f32; self.tri.width * self.tri.height];
+        // Row by row, with the offset, modulation and mask in buffers of one row.
+        phase.par_chunks_mut(w).enumerate().for_each_init(
+            || (vec![0f32; w], vec![0f32; w], vec![false; w]),
+            |(of, md, mk), (j, ph)| {
+                let n = ph.len();
+                self.kernels[s].span(&steps, j * w, ph, &mut of[..n], &mut md[..n], &mut mk[..n]);
+                for (p, &ok) in ph.iter_mut().zip(mk.iter()) {
+                    *p = if ok { *p } else { f32::NAN };
+                }
+            },
+        );
         Ok(WindowPhase { instant: self.instant_image(first_image), phase })
     }
 
@@ -468,11 +535,7 @@ impl Decoder {
         let mut rate = vec![0f32; w * h];
         rate.par_chunks_mut(w.max(1)).enumerate().for_each(|(j, row)| {
             let (a, b) = (&before.phase[j * w..j * w + row.len()], &after.phase[j * w..j * w + row.len()]);
-            for ((r, &pa), &pb) in row.iter_mut().zip(a).zip(b) {
-                // Wrapped difference; NaN (an invalid pixel) fails the bound test.
-                let v = spatial::wrap(pb - pa) * inv_span;
-                *r = if v.abs() <= max_rate { v } else { 0.0 };
-            }
+            phase::rate_span(a, b, inv_span, max_rate, row);
         });
         Ok(rate)
     }

@@ -200,6 +200,25 @@ simd_dispatch! {
     ) => PhaseKernel::span_any
 }
 
+simd_dispatch! {
+    /// One span of [`Decoder::phase_rate_between`](super::Decoder::phase_rate_between):
+    /// `rate[i]` is the wrapped difference `after[i] - before[i]` times `inv_span`, or 0
+    /// where that exceeds `max_rate` in absolute value or is NaN (an invalid pixel in
+    /// either phase). All slices have the same length.
+    pub fn rate_span(before: &[f32], after: &[f32], inv_span: f32, max_rate: f32, rate: &mut [f32]) => rate_span_any
+}
+
+#[inline(always)]
+fn rate_span_any(before: &[f32], after: &[f32], inv_span: f32, max_rate: f32, rate: &mut [f32]) {
+    let n = rate.len();
+    let (before, after) = (&before[..n], &after[..n]);
+    for i in 0..n {
+        // NaN fails the bound test.
+        let v = super::spatial::wrap(after[i] - before[i]) * inv_span;
+        rate[i] = if v.abs() <= max_rate { v } else { 0.0 };
+    }
+}
+
 /// Pixels per chunk of [`PhaseKernel::span`].
 pub const CHUNK: usize = 64;
 
@@ -524,6 +543,7 @@ pub(crate) fn check_raster(what: &'static str, len: usize, width: usize, height:
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::fringe::kernel::simd::{with_cap, Level};
     use std::f64::consts::PI;
 
     fn synth(n: usize, w: usize, h: usize, fs: f32) -> (Vec<Vec<f32>>, Vec<f64>) {
@@ -660,11 +680,12 @@ mod tests {
         assert!((atan2(-1.0, -1.0) + 3.0 * std::f32::consts::FRAC_PI_4).abs() <= 3e-7);
     }
 
-    /// The kernel picks its AVX2 build at run time: both builds give the same bits, on
-    /// integer and on float samples (NaN and infinity included), for any span length
-    /// (a partial last chunk) and start.
+    /// The kernel picks its AVX-512 or AVX2 build at run time: every build gives the
+    /// same bits, on integer and on float samples (NaN and infinity included), for any
+    /// span length (a partial last chunk) and start. (A build the CPU lacks falls back
+    /// to a narrower one.)
     #[test]
-    fn the_avx2_and_portable_kernels_agree_bit_for_bit() {
+    fn the_simd_and_portable_kernels_agree_bit_for_bit() {
         let (w, h) = (203, 3);
         let mut state = 0x9e37_79b9_7f4a_7c15u64;
         let mut next = || {
@@ -699,16 +720,45 @@ mod tests {
                 k.span(&r, 0, ph, of, md, mk)
             }
         };
-        let (a, b) = (run(true, &u), run(false, &u));
-        assert!(a.3.iter().filter(|&&m| m).count() > 50, "most random pixels pass the mask");
-        assert_eq!(a.0, b.0);
-        assert_eq!(a.3, b.3);
-        assert!(a.1.iter().zip(&b.1).chain(a.2.iter().zip(&b.2)).all(|(x, y)| x.to_bits() == y.to_bits()));
-        let (a, b) = (run(true, &f), run(false, &f));
-        assert!(!a.3[5] && !a.3[77] && a.1[5] == 0.0 && a.2[77] == 0.0);
-        assert_eq!(a.0, b.0);
-        assert_eq!(a.3, b.3);
-        assert!(a.1.iter().zip(&b.1).chain(a.2.iter().zip(&b.2)).all(|(x, y)| x.to_bits() == y.to_bits()));
+        for level in [Level::Avx2, Level::Avx512] {
+            let (a, b) = (run(true, &u), with_cap(level, || run(false, &u)));
+            assert!(a.3.iter().filter(|&&m| m).count() > 50, "most random pixels pass the mask");
+            assert_eq!(a.0, b.0, "{level:?}");
+            assert_eq!(a.3, b.3);
+            assert!(a.1.iter().zip(&b.1).chain(a.2.iter().zip(&b.2)).all(|(x, y)| x.to_bits() == y.to_bits()));
+            let (a, b) = (run(true, &f), with_cap(level, || run(false, &f)));
+            assert!(!a.3[5] && !a.3[77] && a.1[5] == 0.0 && a.2[77] == 0.0);
+            assert_eq!(a.0, b.0, "{level:?}");
+            assert_eq!(a.3, b.3);
+            assert!(a.1.iter().zip(&b.1).chain(a.2.iter().zip(&b.2)).all(|(x, y)| x.to_bits() == y.to_bits()));
+        }
+    }
+
+    /// The phase rate of a span: the wrapped difference over the span, 0 past the bound
+    /// and where either phase is NaN; every build gives the same bits.
+    #[test]
+    fn the_rate_span_wraps_bounds_and_agrees_across_builds() {
+        let n = 203;
+        let before: Vec<f32> = (0..n).map(|i| ((i * 37 % 101) as f32 / 101.0 - 0.5) * 2.0 * PI as f32).collect();
+        let mut after: Vec<f32> = (0..n).map(|i| ((i * 53 % 97) as f32 / 97.0 - 0.5) * 2.0 * PI as f32).collect();
+        after[9] = f32::NAN;
+        let (inv_span, max_rate) = (1.0 / 3.0, 0.5);
+        let mut portable = vec![7f32; n];
+        rate_span_any(&before, &after, inv_span, max_rate, &mut portable);
+        for i in 0..n {
+            let d = (after[i] as f64 - before[i] as f64 + PI).rem_euclid(2.0 * PI) - PI;
+            let v = d / 3.0;
+            let want = if v.abs() <= max_rate as f64 { v } else { 0.0 };
+            // At most an ulp or two of f32 rounding, except on the bound itself.
+            assert!((portable[i] as f64 - want).abs() < 1e-5 || (v.abs() - 0.5).abs() < 1e-5, "pixel {i}");
+        }
+        assert_eq!(portable[9], 0.0);
+        assert!(portable.iter().filter(|&&r| r == 0.0).count() > 10 && portable.iter().any(|&r| r != 0.0));
+        for level in [Level::Portable, Level::Avx2, Level::Avx512] {
+            let mut r = vec![7f32; n];
+            with_cap(level, || rate_span(&before, &after, inv_span, max_rate, &mut r));
+            assert!(r.iter().zip(&portable).all(|(x, y)| x.to_bits() == y.to_bits()), "{level:?}");
+        }
     }
 
     #[test]

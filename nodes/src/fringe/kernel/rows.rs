@@ -8,8 +8,9 @@
 //! ([`PhaseKernel::span`]), the orders and the points, on buffers of one row per set
 //! that stay in the L1 cache. Each pass over a row is written without branches, as a
 //! pass over arrays, so that it vectorises (AVX2 when the CPU has it, chosen at run
-//! time); the compaction of the accepted points writes every pixel at a cursor that
-//! advances only for the accepted ones ([`BlockPoints`]). The arithmetic per
+//! time); the compaction of the accepted points copies runs of accepted pixels whole
+//! and writes the pixels of mixed runs at a cursor that advances only for the accepted
+//! ones ([`BlockPoints`]). The arithmetic per
 //! pixel is that of the map-based path (the same functions), so the points are the same
 //! bit for bit whichever path, CPU or thread count.
 
@@ -33,14 +34,13 @@ pub(super) struct Limits {
 
 impl Limits {
     /// The point of a pixel with wrapped phase `phase`, order `order` and modulation
-    /// `modulation`, from its entries of [`Triangulator::rows`], and whether it is
+    /// `modulation`, from its entry of [`Triangulator::rows`], and whether it is
     /// accepted: not when its column falls outside the projector, the ray misses the
     /// column plane, the depth is out of range or anything is not finite. Branch-free.
     #[inline(always)]
     fn point_flag_with(
         &self,
         tri: &Triangulator,
-        dot: [f64; 2],
         ray: [f64; 2],
         phase: f32,
         order: i32,
@@ -48,7 +48,7 @@ impl Limits {
     ) -> ([f32; 3], bool) {
         let col = (phase as f64 + TAU * order as f64) * self.scale;
         let inside = (col >= -0.5) & (col <= self.columns - 0.5);
-        let (x, ok) = tri.point_flag_with(dot, ray, col);
+        let (x, ok) = tri.point_flag_with(ray, col);
         let depth = (x[2] >= self.z0) & (x[2] <= self.z1);
         let xf = [x[0] as f32, x[1] as f32, x[2] as f32];
         let finite = xf[0].is_finite() & xf[1].is_finite() & xf[2].is_finite() & modulation.is_finite();
@@ -249,13 +249,13 @@ fn triangulate_row_any(
     keep: &mut [bool],
 ) -> usize {
     let w = phase.len();
-    let (dots, rays) = tri.rows(start, w);
+    let rays = tri.rows(start, w);
     let (order, modulation, valid, keep) = (&order[..w], &modulation[..w], &valid[..w], &mut keep[..w]);
     let (xs, rest) = xyz.split_at_mut(w);
     let (ys, zs) = rest.split_at_mut(w);
     let (ys, zs) = (&mut ys[..w], &mut zs[..w]);
     for i in 0..w {
-        let (x, good) = lim.point_flag_with(tri, dots[i], rays[i], phase[i], order[i], modulation[i]);
+        let (x, good) = lim.point_flag_with(tri, rays[i], phase[i], order[i], modulation[i]);
         xs[i] = x[0];
         ys[i] = x[1];
         zs[i] = x[2];
@@ -264,10 +264,16 @@ fn triangulate_row_any(
     keep.iter().filter(|&&k| k).count()
 }
 
+/// Pixels per run of [`BlockPoints::push_row`]: a run whose pixels are all accepted is
+/// copied as it is, one whose pixels are all rejected is skipped.
+const RUN: usize = 64;
+
 /// The points of a block of rows. Each row is compacted straight into the block's
-/// columns: every pixel is written at a cursor in the columns' spare capacity, and the
-/// cursor advances by one per accepted point (no branch per pixel). The columns are
-/// reserved up front but never filled beforehand.
+/// columns, a run of [`RUN`] pixels at a time: a run of accepted pixels only (inside the
+/// face) is appended whole, a run of rejected pixels only (the background) is skipped,
+/// and a mixed run writes every pixel at a cursor in the columns' spare capacity that
+/// advances by one per accepted point (no branch per pixel). The columns are reserved
+/// up front but never filled beforehand.
 pub(super) struct BlockPoints {
     pts: Points,
 }
@@ -290,38 +296,144 @@ impl BlockPoints {
         p.y.reserve(w);
         p.z.reserve(w);
         p.quality.reserve(w);
-        let m = {
-            let (u, v) = (&mut p.u.spare_capacity_mut()[..w], &mut p.v.spare_capacity_mut()[..w]);
-            let (x, y) = (&mut p.x.spare_capacity_mut()[..w], &mut p.y.spare_capacity_mut()[..w]);
-            let (z, q) = (&mut p.z.spare_capacity_mut()[..w], &mut p.quality.spare_capacity_mut()[..w]);
-            let mut m = 0;
-            for i in 0..w {
-                // `m <= i < w`: the slot exists; it is overwritten unless the pixel is
-                // kept.
-                u[m].write(i as u16);
-                v[m].write(j as u16);
-                x[m].write(xs[i]);
-                y[m].write(ys[i]);
-                z[m].write(zs[i]);
-                q[m].write(md[i]);
-                m += usize::from(keep[i]);
+        let mut i0 = 0;
+        while i0 < w {
+            let r = i0..(i0 + RUN).min(w);
+            i0 = r.end;
+            let kept = keep[r.clone()].iter().filter(|&&k| k).count();
+            if kept == 0 {
+                continue;
             }
-            m
-        };
-        // SAFETY: slots `len .. len + m` of every column were written above (each slot
-        // below the final cursor holds a kept pixel), and `m <= w` fits the reserve.
-        unsafe {
-            let n = p.u.len() + m;
-            p.u.set_len(n);
-            p.v.set_len(n);
-            p.x.set_len(n);
-            p.y.set_len(n);
-            p.z.set_len(n);
-            p.quality.set_len(n);
+            if kept == r.len() {
+                p.u.extend(r.clone().map(|i| i as u16));
+                p.v.extend(std::iter::repeat_n(j as u16, r.len()));
+                p.x.extend_from_slice(&xs[r.clone()]);
+                p.y.extend_from_slice(&ys[r.clone()]);
+                p.z.extend_from_slice(&zs[r.clone()]);
+                p.quality.extend_from_slice(&md[r]);
+                continue;
+            }
+            let n = r.len();
+            let m = {
+                let (u, v) = (&mut p.u.spare_capacity_mut()[..n], &mut p.v.spare_capacity_mut()[..n]);
+                let (x, y) = (&mut p.x.spare_capacity_mut()[..n], &mut p.y.spare_capacity_mut()[..n]);
+                let (z, q) = (&mut p.z.spare_capacity_mut()[..n], &mut p.quality.spare_capacity_mut()[..n]);
+                let mut m = 0;
+                for i in r {
+                    // `m <= i - start < n`: the slot exists; it is overwritten unless the
+                    // pixel is kept.
+                    u[m].write(i as u16);
+                    v[m].write(j as u16);
+                    x[m].write(xs[i]);
+                    y[m].write(ys[i]);
+                    z[m].write(zs[i]);
+                    q[m].write(md[i]);
+                    m += usize::from(keep[i]);
+                }
+                m
+            };
+            // SAFETY: slots `len .. len + m` of every column were written above (each
+            // slot below the final cursor holds a kept pixel), and `m <= n` fits in the
+            // row's reserve, of which the earlier runs of the row used at most
+            // `start` slots.
+            unsafe {
+                let n = p.u.len() + m;
+                p.u.set_len(n);
+                p.v.set_len(n);
+                p.x.set_len(n);
+                p.y.set_len(n);
+                p.z.set_len(n);
+                p.quality.set_len(n);
+            }
         }
     }
 
     pub fn finish(self) -> Points {
         self.pts
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fringe::kernel::simd::{with_cap, Level};
+    use crate::rig::Rig;
+
+    /// A row of `w` pixels with phases, orders and modulations spread over the
+    /// projector and beyond it, NaN and infinite entries, and a validity pattern with
+    /// runs (of 64) of valid pixels only, of invalid pixels only, a mixed run and a run
+    /// with a single valid pixel.
+    fn row(w: usize, seed: u64) -> (Vec<f32>, Vec<i32>, Vec<f32>, Vec<bool>) {
+        let mut state = seed;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut phase: Vec<f32> = (0..w).map(|_| ((next() - 0.5) * TAU) as f32).collect();
+        let order: Vec<i32> = (0..w).map(|_| (next() * 44.0) as i32 - 1).collect();
+        let mut modulation: Vec<f32> = (0..w).map(|_| next() as f32).collect();
+        phase[3] = f32::NAN;
+        modulation[4] = f32::INFINITY;
+        let valid = (0..w).map(|i| matches!(i / 64, 0 | 3 | 5) || (i / 64 == 1 && i % 3 != 0) || i == 4 * 64 + 17).collect();
+        (phase, order, modulation, valid)
+    }
+
+    /// Every build of the row triangulation gives the same bits and flags as the
+    /// portable code.
+    #[test]
+    fn the_simd_and_portable_row_triangulations_agree_bit_for_bit() {
+        let rig = Rig::default_synthetic();
+        let tri = Triangulator::new(&rig).unwrap();
+        let w = tri.width;
+        let lim = Limits { columns: rig.projector.width as f64, z0: 400.0, z1: 1500.0, scale: 24.0 / TAU };
+        for (j, seed) in [(0usize, 1u64), (200, 2), (tri.height - 1, 3)] {
+            let (phase, order, modulation, valid) = row(w, seed);
+            let (mut xyz, mut keep) = (vec![0f32; 3 * w], vec![false; w]);
+            let n = triangulate_row_any(&lim, &tri, j * w, &phase, &order, &modulation, &valid, &mut xyz, &mut keep);
+            assert!(n > 20 && n < w, "row {j}: some points kept, some not ({n})");
+            assert!(!keep[3] && !keep[4]);
+            for level in [Level::Portable, Level::Avx2, Level::Avx512] {
+                let (mut xyz2, mut keep2) = (vec![0f32; 3 * w], vec![false; w]);
+                let n2 = with_cap(level, || {
+                    triangulate_row(&lim, &tri, j * w, &phase, &order, &modulation, &valid, &mut xyz2, &mut keep2)
+                });
+                assert_eq!((n, &keep), (n2, &keep2), "{level:?}, row {j}");
+                let bits = |x: &[f32], k: &[bool]| -> Vec<u32> {
+                    (0..w).filter(|&i| k[i]).flat_map(|i| [x[i], x[w + i], x[2 * w + i]].map(f32::to_bits)).collect()
+                };
+                assert_eq!(bits(&xyz, &keep), bits(&xyz2, &keep2), "{level:?}, row {j}");
+            }
+        }
+    }
+
+    /// The compaction keeps exactly the accepted pixels, in order, across whole runs of
+    /// accepted and of rejected pixels, mixed runs and a short last run, over several
+    /// rows of one block.
+    #[test]
+    fn push_row_keeps_exactly_the_accepted_pixels_in_order() {
+        let w = 330;
+        let mut out = BlockPoints::new(16);
+        let mut want = Points::default();
+        for j in [5usize, 6, 9] {
+            let (_, _, modulation, mut keep) = row(w, j as u64);
+            keep[w - 1] = j != 6;
+            let xyz: Vec<f32> = (0..3 * w).map(|k| (k * 7 + j) as f32).collect();
+            out.push_row(j, &xyz, &modulation, &keep);
+            for i in (0..w).filter(|&i| keep[i]) {
+                want.u.push(i as u16);
+                want.v.push(j as u16);
+                want.x.push(xyz[i]);
+                want.y.push(xyz[w + i]);
+                want.z.push(xyz[2 * w + i]);
+                want.quality.push(modulation[i]);
+            }
+        }
+        let got = out.finish();
+        assert!(want.len() > 3 * 150 && want.len() < 3 * w);
+        assert_eq!(got.u, want.u);
+        assert_eq!(got.v, want.v);
+        assert!(got.x.iter().zip(&want.x).all(|(a, b)| a.to_bits() == b.to_bits()));
+        assert_eq!((got.x.len(), got.y, got.z), (want.x.len(), want.y, want.z));
+        assert!(got.quality.iter().zip(&want.quality).all(|(a, b)| a.to_bits() == b.to_bits()));
     }
 }

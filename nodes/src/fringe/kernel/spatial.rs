@@ -765,6 +765,7 @@ fn grow_into_cut(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::fringe::kernel::simd::{with_cap, Level};
     use std::f64::consts::{PI, TAU};
 
     fn wrap64(x: f64) -> f64 {
@@ -850,12 +851,18 @@ mod tests {
         assert_eq!(g.label[27], NO_GROUP);
     }
 
-    /// The per-row passes run in an AVX2 build when the CPU has it (the `*_simd` dispatchers); called
-    /// directly they run in the baseline build. Both give the same bits, on a noisy
-    /// phase with holes, NaN and steps over the limit, on every row (first and last
-    /// included) and with both key layouts.
+    /// The per-row passes run in an AVX-512 or AVX2 build when the CPU has it (the
+    /// `*_simd` dispatchers); called directly they run in the baseline build. Every build
+    /// gives the same bits, on a noisy phase with holes, NaN and steps over the limit, on
+    /// every row (first and last included) and with both key layouts.
     #[test]
-    fn the_avx2_and_portable_row_passes_agree_bit_for_bit() {
+    fn the_simd_and_portable_row_passes_agree_bit_for_bit() {
+        for level in [Level::Avx2, Level::Avx512] {
+            with_cap(level, row_passes_agree);
+        }
+    }
+
+    fn row_passes_agree() {
         let (w, h) = (77, 9);
         let mut state = 0x2545_f491_4f6c_dd1du64;
         let mut next = || {

@@ -5,8 +5,10 @@
 //! camera centre. The projector column c is the plane `(r1 - a r3) . X + (t1 - a t3) = 0`
 //! with `a = (c - cx_p) / fx_p`, r1, r3 the first and third rows of R and t1, t3 of t
 //! (`X_p = R X_c + t`). Hence `s = (a t3 - t1) / (r1.r - a r3.r)` with `r = (x_n, y_n, 1)`;
-//! the camera-frame depth z equals s. [`Triangulator`] caches `r1.r` and `r3.r` per
-//! pixel, so a point costs a handful of flops.
+//! the camera-frame depth z equals s. [`Triangulator`] caches the undistorted ray per
+//! pixel and forms `r1.r` and `r3.r` from it (two dot products, cheaper than reading
+//! them from a second per-pixel table: a decode is bound by memory traffic), so a point
+//! costs a handful of flops.
 
 use rayon::prelude::*;
 
@@ -59,8 +61,9 @@ pub struct Triangulator {
     pub height: usize,
     /// Normalised undistorted (x_n, y_n) per pixel.
     rays: Vec<[f64; 2]>,
-    /// (r1 . r, r3 . r) per pixel.
-    dots: Vec<[f64; 2]>,
+    /// The first and third rows of the projector's rotation.
+    r1: [f64; 3],
+    r3: [f64; 3],
     t1: f64,
     t3: f64,
     cx: f64,
@@ -99,16 +102,12 @@ impl Triangulator {
                 }
             })
             .collect();
-        let r = &pr.rotation;
-        let dots = rays
-            .iter()
-            .map(|n| [r[0][0] * n[0] + r[0][1] * n[1] + r[0][2], r[2][0] * n[0] + r[2][1] * n[1] + r[2][2]])
-            .collect();
         Ok(Triangulator {
             width: w,
             height: h,
             rays,
-            dots,
+            r1: pr.rotation[0],
+            r3: pr.rotation[2],
             t1: pr.translation[0],
             t3: pr.translation[2],
             cx: pr.cx,
@@ -121,24 +120,27 @@ impl Triangulator {
     /// undistorted gives `None`.
     #[inline]
     pub fn point(&self, p: usize, column: f64) -> Option<[f64; 3]> {
-        let (x, ok) = self.point_flag_with(self.dots[p], self.rays[p], column);
+        let (x, ok) = self.point_flag_with(self.rays[p], column);
         ok.then_some(x)
     }
 
-    /// [`point`](Self::point) without branches, from a pixel's entries of
+    /// [`point`](Self::point) without branches, from a pixel's entry of
     /// [`rows`](Self::rows): the point and whether it is valid (the point is meaningless
     /// when not).
     #[inline(always)]
-    pub fn point_flag_with(&self, dot: [f64; 2], ray: [f64; 2], column: f64) -> ([f64; 3], bool) {
+    pub fn point_flag_with(&self, ray: [f64; 2], column: f64) -> ([f64; 3], bool) {
+        let (r1, r3) = (&self.r1, &self.r3);
+        let p1 = r1[0] * ray[0] + r1[1] * ray[1] + r1[2];
+        let p3 = r3[0] * ray[0] + r3[1] * ray[1] + r3[2];
         let a = (column - self.cx) * self.inv_fx;
-        let (s, ok) = solve_flag(dot[0], dot[1], self.t1, self.t3, a);
+        let (s, ok) = solve_flag(p1, p3, self.t1, self.t3, a);
         let x = [s * ray[0], s * ray[1], s];
         (x, ok & x[0].is_finite() & x[1].is_finite() & x[2].is_finite())
     }
 
-    /// The cached `(r1 . r, r3 . r)` and rays of pixels `start .. start + len`.
-    pub fn rows(&self, start: usize, len: usize) -> (&[[f64; 2]], &[[f64; 2]]) {
-        (&self.dots[start..start + len], &self.rays[start..start + len])
+    /// The cached rays of pixels `start .. start + len`.
+    pub fn rows(&self, start: usize, len: usize) -> &[[f64; 2]] {
+        &self.rays[start..start + len]
     }
 
     /// Normalised undistorted coordinates of pixel index `p`.
