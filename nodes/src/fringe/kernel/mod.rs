@@ -47,18 +47,14 @@ macro_rules! simd_dispatch {
                 unsafe fn avx2 $(<$($g: $b),*>)? ($($arg: $ty),*) $(-> $ret)? {
                     $imp($($arg),*)
                 }
-                let cap = $crate::fringe::kernel::simd::cap();
-                if cap >= $crate::fringe::kernel::simd::Level::Avx512
-                    && std::arch::is_x86_feature_detected!("avx512f")
-                    && std::arch::is_x86_feature_detected!("avx512bw")
-                    && std::arch::is_x86_feature_detected!("avx512vl")
-                    && std::arch::is_x86_feature_detected!("avx512dq")
-                {
-                    // SAFETY: the CPU has these AVX-512 subsets (checked just above).
+                use $crate::fringe::kernel::simd;
+                let level = simd::cap().min(simd::detected());
+                if level == simd::Level::Avx512 {
+                    // SAFETY: the CPU has these AVX-512 subsets (`simd::detected`).
                     return unsafe { avx512($($arg),*) };
                 }
-                if cap >= $crate::fringe::kernel::simd::Level::Avx2 && std::arch::is_x86_feature_detected!("avx2") {
-                    // SAFETY: the CPU has AVX2 (checked just above).
+                if level == simd::Level::Avx2 {
+                    // SAFETY: the CPU has AVX2 (`simd::detected`).
                     return unsafe { avx2($($arg),*) };
                 }
             }
@@ -84,15 +80,42 @@ pub mod simd {
         static CAP: Cell<Level> = const { Cell::new(Level::Avx512) };
     }
 
-    /// The widest build a dispatcher may pick on the calling thread (the CPU may allow
-    /// less). [`Level::Avx512`] unless [`with_cap`] lowers it.
+    /// The widest build this CPU runs: [`Level::Avx512`] with AVX-512 F, BW, VL and DQ,
+    /// else [`Level::Avx2`] with AVX2, else [`Level::Portable`].
+    pub fn detected() -> Level {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512bw")
+                && std::arch::is_x86_feature_detected!("avx512vl")
+                && std::arch::is_x86_feature_detected!("avx512dq")
+            {
+                return Level::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                return Level::Avx2;
+            }
+        }
+        Level::Portable
+    }
+
+    /// The widest build a dispatcher may pick on the calling thread; it runs
+    /// `cap().min(detected())`. [`Level::Avx512`] unless [`with_cap`] lowers it.
     pub fn cap() -> Level {
         CAP.with(Cell::get)
     }
 
-    /// Runs `f` with the dispatchers it calls on this thread (not those that run on
-    /// the rayon workers it hands work to) capped at `level`: how tests run every build
-    /// the CPU has on the same input.
+    /// The builds above the portable one that this CPU runs, narrowest first: what a
+    /// test compares with the portable code (empty on a CPU without AVX2).
+    pub fn vector_levels() -> Vec<Level> {
+        [Level::Avx2, Level::Avx512].into_iter().filter(|&l| l <= detected()).collect()
+    }
+
+    /// Runs `f` with the dispatchers it calls on this thread capped at `level`: how
+    /// tests run every build the CPU has on the same input. Dispatchers that `f`'s
+    /// rayon tasks call on the pool's workers are not capped, so call it from a thread
+    /// outside the pool (a test's own thread) and on passes called directly; on a pool
+    /// worker, tasks it steals while waiting would run capped too.
     pub fn with_cap<R>(level: Level, f: impl FnOnce() -> R) -> R {
         struct Restore(Level);
         impl Drop for Restore {

@@ -171,9 +171,9 @@ pub fn wrapped_phase<T: Sample>(
 /// per block of rows, as the fused temporal decoder calls it). Pixels are processed in
 /// chunks of [`CHUNK`]: the steps are accumulated image by image into small arrays and
 /// the phase, offset, modulation and mask of the chunk are then computed without
-/// branches, so that both loops vectorise (AVX2 when the CPU has it, chosen at run time;
-/// the same IEEE operations in the same order either way, so the output is
-/// bit-identical on every x86-64 CPU).
+/// branches, so that both loops vectorise (AVX-512 or AVX2 when the CPU has it, chosen
+/// at run time; the same IEEE operations in the same order in every build, so the
+/// output is bit-identical on every x86-64 CPU).
 #[derive(Clone, Debug)]
 pub struct PhaseKernel {
     /// `(cos, sin)` of step k's shift `2 pi k / N`, computed in f64 and rounded once.
@@ -543,7 +543,7 @@ pub(crate) fn check_raster(what: &'static str, len: usize, width: usize, height:
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fringe::kernel::simd::{with_cap, Level};
+    use crate::fringe::kernel::simd::{vector_levels, with_cap, Level};
     use std::f64::consts::PI;
 
     fn synth(n: usize, w: usize, h: usize, fs: f32) -> (Vec<Vec<f32>>, Vec<f64>) {
@@ -680,10 +680,10 @@ mod tests {
         assert!((atan2(-1.0, -1.0) + 3.0 * std::f32::consts::FRAC_PI_4).abs() <= 3e-7);
     }
 
-    /// The kernel picks its AVX-512 or AVX2 build at run time: every build gives the
-    /// same bits, on integer and on float samples (NaN and infinity included), for any
-    /// span length (a partial last chunk) and start. (A build the CPU lacks falls back
-    /// to a narrower one.)
+    /// The kernel picks its AVX-512 or AVX2 build at run time: every build the CPU has
+    /// ([`vector_levels`]) gives the portable code's bits, on integer and on float
+    /// samples (NaN and infinity included), for any span length (a partial last chunk)
+    /// and start.
     #[test]
     fn the_simd_and_portable_kernels_agree_bit_for_bit() {
         let (w, h) = (203, 3);
@@ -720,7 +720,7 @@ mod tests {
                 k.span(&r, 0, ph, of, md, mk)
             }
         };
-        for level in [Level::Avx2, Level::Avx512] {
+        for level in vector_levels() {
             let (a, b) = (run(true, &u), with_cap(level, || run(false, &u)));
             assert!(a.3.iter().filter(|&&m| m).count() > 50, "most random pixels pass the mask");
             assert_eq!(a.0, b.0, "{level:?}");
@@ -735,13 +735,15 @@ mod tests {
     }
 
     /// The phase rate of a span: the wrapped difference over the span, 0 past the bound
-    /// and where either phase is NaN; every build gives the same bits.
+    /// and where either phase is NaN; every build the CPU has gives the same bits.
     #[test]
-    fn the_rate_span_wraps_bounds_and_agrees_across_builds() {
+    fn the_rate_span_wraps_and_bounds_and_its_builds_agree_bit_for_bit() {
         let n = 203;
         let before: Vec<f32> = (0..n).map(|i| ((i * 37 % 101) as f32 / 101.0 - 0.5) * 2.0 * PI as f32).collect();
         let mut after: Vec<f32> = (0..n).map(|i| ((i * 53 % 97) as f32 / 97.0 - 0.5) * 2.0 * PI as f32).collect();
         after[9] = f32::NAN;
+        let mut before = before;
+        before[12] = f32::NAN;
         let (inv_span, max_rate) = (1.0 / 3.0, 0.5);
         let mut portable = vec![7f32; n];
         rate_span_any(&before, &after, inv_span, max_rate, &mut portable);
@@ -752,9 +754,9 @@ mod tests {
             // At most an ulp or two of f32 rounding, except on the bound itself.
             assert!((portable[i] as f64 - want).abs() < 1e-5 || (v.abs() - 0.5).abs() < 1e-5, "pixel {i}");
         }
-        assert_eq!(portable[9], 0.0);
+        assert_eq!((portable[9], portable[12]), (0.0, 0.0));
         assert!(portable.iter().filter(|&&r| r == 0.0).count() > 10 && portable.iter().any(|&r| r != 0.0));
-        for level in [Level::Portable, Level::Avx2, Level::Avx512] {
+        for level in std::iter::once(Level::Portable).chain(vector_levels()) {
             let mut r = vec![7f32; n];
             with_cap(level, || rate_span(&before, &after, inv_span, max_rate, &mut r));
             assert!(r.iter().zip(&portable).all(|(x, y)| x.to_bits() == y.to_bits()), "{level:?}");

@@ -7,8 +7,8 @@
 //! in parallel, and for each row computes the phase of every set
 //! ([`PhaseKernel::span`]), the orders and the points, on buffers of one row per set
 //! that stay in the L1 cache. Each pass over a row is written without branches, as a
-//! pass over arrays, so that it vectorises (AVX2 when the CPU has it, chosen at run
-//! time); the compaction of the accepted points copies runs of accepted pixels whole
+//! pass over arrays, so that it vectorises (AVX-512 or AVX2 when the CPU has it,
+//! chosen at run time); the compaction of the accepted points copies runs of accepted pixels whole
 //! and writes the pixels of mixed runs at a cursor that advances only for the accepted
 //! ones ([`BlockPoints`]). The arithmetic per
 //! pixel is that of the map-based path (the same functions), so the points are the same
@@ -320,8 +320,8 @@ impl BlockPoints {
                 let (z, q) = (&mut p.z.spare_capacity_mut()[..n], &mut p.quality.spare_capacity_mut()[..n]);
                 let mut m = 0;
                 for i in r {
-                    // `m <= i - start < n`: the slot exists; it is overwritten unless the
-                    // pixel is kept.
+                    // `m <= i - r.start < n`: the slot exists; it is overwritten unless
+                    // the pixel is kept.
                     u[m].write(i as u16);
                     v[m].write(j as u16);
                     x[m].write(xs[i]);
@@ -332,10 +332,14 @@ impl BlockPoints {
                 }
                 m
             };
-            // SAFETY: slots `len .. len + m` of every column were written above (each
-            // slot below the final cursor holds a kept pixel), and `m <= n` fits in the
-            // row's reserve, of which the earlier runs of the row used at most
-            // `start` slots.
+            debug_assert!([p.v.len(), p.x.len(), p.y.len(), p.z.len(), p.quality.len()]
+                .iter()
+                .all(|&l| l == p.u.len()));
+            // SAFETY: the six columns always have the same length (every path appends to
+            // all six, and `pts` is private), so slots `len .. len + m` of every column
+            // are those written above (each slot below the final cursor holds a kept
+            // pixel); `m <= n` fits in the row's reserve, of which the earlier runs of the
+            // row used at most the run's start `i0 - n` slots.
             unsafe {
                 let n = p.u.len() + m;
                 p.u.set_len(n);
@@ -356,7 +360,7 @@ impl BlockPoints {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fringe::kernel::simd::{with_cap, Level};
+    use crate::fringe::kernel::simd::{vector_levels, with_cap, Level};
     use crate::rig::Rig;
 
     /// A row of `w` pixels with phases, orders and modulations spread over the
@@ -374,7 +378,8 @@ mod tests {
         let mut modulation: Vec<f32> = (0..w).map(|_| next() as f32).collect();
         phase[3] = f32::NAN;
         modulation[4] = f32::INFINITY;
-        let valid = (0..w).map(|i| matches!(i / 64, 0 | 3 | 5) || (i / 64 == 1 && i % 3 != 0) || i == 4 * 64 + 17).collect();
+        let valid =
+            (0..w).map(|i| matches!(i / 64, 0 | 3 | 5) || (i / 64 == 1 && i % 3 != 0) || i == 4 * 64 + 17).collect();
         (phase, order, modulation, valid)
     }
 
@@ -392,7 +397,7 @@ mod tests {
             let n = triangulate_row_any(&lim, &tri, j * w, &phase, &order, &modulation, &valid, &mut xyz, &mut keep);
             assert!(n > 20 && n < w, "row {j}: some points kept, some not ({n})");
             assert!(!keep[3] && !keep[4]);
-            for level in [Level::Portable, Level::Avx2, Level::Avx512] {
+            for level in std::iter::once(Level::Portable).chain(vector_levels()) {
                 let (mut xyz2, mut keep2) = (vec![0f32; 3 * w], vec![false; w]);
                 let n2 = with_cap(level, || {
                     triangulate_row(&lim, &tri, j * w, &phase, &order, &modulation, &valid, &mut xyz2, &mut keep2)

@@ -195,7 +195,7 @@ fn usable_row(
 }
 
 simd_dispatch! {
-    /// [`usable_row`] in the AVX2 build when the CPU has it.
+    /// [`usable_row`] in the AVX-512 or AVX2 build when the CPU has it.
     fn usable_row_simd(
         row: (&[f32], &[bool]),
         up: Option<(&[f32], &[bool])>,
@@ -207,17 +207,17 @@ simd_dispatch! {
 }
 
 simd_dispatch! {
-    /// [`reliability_row`] in the AVX2 build when the CPU has it.
+    /// [`reliability_row`] in the AVX-512 or AVX2 build when the CPU has it.
     fn reliability_row_simd(above: (&[f32], &[bool]), at: (&[f32], &[bool]), below: (&[f32], &[bool]), limit: f32, out: &mut [f32]) => reliability_row
 }
 
 simd_dispatch! {
-    /// [`edge_count`] in the AVX2 build when the CPU has it.
+    /// [`edge_count`] in the AVX-512 or AVX2 build when the CPU has it.
     fn edge_count_simd(m: &[bool], below: Option<&[bool]>) -> usize => edge_count
 }
 
 simd_dispatch! {
-    /// [`EdgeRow::fill`] in the AVX2 build when the CPU has it.
+    /// [`EdgeRow::fill`] in the AVX-512 or AVX2 build when the CPU has it.
     fn fill_simd(buf: &mut EdgeRow, base: usize, row: RowData, below: Option<(&[bool], &[f32], &[f32])>, packed: bool) -> usize => EdgeRow::fill
 }
 
@@ -765,7 +765,7 @@ fn grow_into_cut(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fringe::kernel::simd::{with_cap, Level};
+    use crate::fringe::kernel::simd::{vector_levels, with_cap};
     use std::f64::consts::{PI, TAU};
 
     fn wrap64(x: f64) -> f64 {
@@ -853,11 +853,13 @@ mod tests {
 
     /// The per-row passes run in an AVX-512 or AVX2 build when the CPU has it (the
     /// `*_simd` dispatchers); called directly they run in the baseline build. Every build
-    /// gives the same bits, on a noisy phase with holes, NaN and steps over the limit, on
-    /// every row (first and last included) and with both key layouts.
+    /// the CPU has gives the same bits, on a noisy phase with holes, NaN and steps over
+    /// the limit, on every row (first and last included) and with both key layouts. (The
+    /// whole-frame `reliability` used as a reference runs on the pool, in the widest
+    /// build, uncapped.)
     #[test]
     fn the_simd_and_portable_row_passes_agree_bit_for_bit() {
-        for level in [Level::Avx2, Level::Avx512] {
+        for level in vector_levels() {
             with_cap(level, row_passes_agree);
         }
     }

@@ -814,3 +814,21 @@ fn the_cross_places_the_groups_whose_residual_agrees_with_the_first_s() {
     assert_eq!(absolute::placed_groups(&[(0, 20, 0.7), (3, 18, 0.1)], max), vec![]);
     assert_eq!(absolute::placed_groups(&[(0, 20, f64::NAN), (3, 18, 0.1)], max), vec![]);
 }
+
+/// The SIMD cap is per thread, defaults to the widest build, and is restored when the
+/// capped closure returns or panics; the builds a test compares are those the CPU has.
+#[test]
+fn the_simd_cap_is_restored_after_the_capped_call_even_on_panic() {
+    use super::simd::{cap, detected, vector_levels, with_cap, Level};
+    assert_eq!(cap(), Level::Avx512);
+    assert_eq!(with_cap(Level::Portable, cap), Level::Portable);
+    assert_eq!(cap(), Level::Avx512);
+    let r = std::panic::catch_unwind(|| with_cap(Level::Avx2, || panic!("inside the capped call")));
+    assert!(r.is_err());
+    assert_eq!(cap(), Level::Avx512);
+    // Another thread is not capped.
+    with_cap(Level::Portable, || assert_eq!(std::thread::spawn(cap).join().unwrap(), Level::Avx512));
+    let levels = vector_levels();
+    assert!(levels.iter().all(|&l| l > Level::Portable && l <= detected()));
+    assert_eq!(levels.last().copied().unwrap_or(Level::Portable), detected());
+}
