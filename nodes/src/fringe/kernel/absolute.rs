@@ -650,10 +650,9 @@ impl MarkerSearch {
             // One side only (the other lies in a cut line or a dropped island within
             // reach), or the two sides in different groups (a cut line along the arm):
             // extrapolate each side from its two nearest pixels, if both are grouped.
-            let one_sided = |x: usize| if x == 0 { None } else { Some((x - 1, x)) };
             let pairs: [Option<(usize, usize)>; 2] = match (left, right) {
                 (Some(il), Some(ir)) if groups.label[row + il] == groups.label[row + ir] => [Some((il, ir)), None],
-                (l, r) => [l.and_then(one_sided), r.filter(|&x| x + 1 < w).map(|x| (x, x + 1))],
+                (l, r) => [l.filter(|&x| x > 0).map(|x| (x - 1, x)), r.filter(|&x| x + 1 < w).map(|x| (x, x + 1))],
             };
             for (il, ir) in pairs.into_iter().flatten() {
                 let (pl, pr) = (row + il, row + ir);

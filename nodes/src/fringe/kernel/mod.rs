@@ -263,6 +263,31 @@ impl Points {
         }
         out
     }
+    /// Room for `n` more points in every column.
+    fn reserve(&mut self, n: usize) {
+        self.u.reserve(n);
+        self.v.reserve(n);
+        self.x.reserve(n);
+        self.y.reserve(n);
+        self.z.reserve(n);
+        self.quality.reserve(n);
+    }
+    /// Sets the length of every column to `n`.
+    ///
+    /// # Safety
+    /// `n` is within every column's capacity, and every column's slots below `n` are
+    /// initialised ([`Vec::set_len`]'s contract, for all six).
+    unsafe fn set_len(&mut self, n: usize) {
+        // SAFETY: the caller's contract, column by column.
+        unsafe {
+            self.u.set_len(n);
+            self.v.set_len(n);
+            self.x.set_len(n);
+            self.y.set_len(n);
+            self.z.set_len(n);
+            self.quality.set_len(n);
+        }
+    }
     fn append(&mut self, o: &mut Points) {
         self.u.append(&mut o.u);
         self.v.append(&mut o.v);

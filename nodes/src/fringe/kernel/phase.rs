@@ -739,10 +739,9 @@ mod tests {
     #[test]
     fn the_rate_span_wraps_and_bounds_and_its_builds_agree_bit_for_bit() {
         let n = 203;
-        let before: Vec<f32> = (0..n).map(|i| ((i * 37 % 101) as f32 / 101.0 - 0.5) * 2.0 * PI as f32).collect();
+        let mut before: Vec<f32> = (0..n).map(|i| ((i * 37 % 101) as f32 / 101.0 - 0.5) * 2.0 * PI as f32).collect();
         let mut after: Vec<f32> = (0..n).map(|i| ((i * 53 % 97) as f32 / 97.0 - 0.5) * 2.0 * PI as f32).collect();
         after[9] = f32::NAN;
-        let mut before = before;
         before[12] = f32::NAN;
         let (inv_span, max_rate) = (1.0 / 3.0, 0.5);
         let mut portable = vec![7f32; n];

@@ -290,12 +290,7 @@ impl BlockPoints {
         let w = keep.len();
         let (xs, ys, zs, md) = (&xyz[..w], &xyz[w..2 * w], &xyz[2 * w..3 * w], &modulation[..w]);
         let p = &mut self.pts;
-        p.u.reserve(w);
-        p.v.reserve(w);
-        p.x.reserve(w);
-        p.y.reserve(w);
-        p.z.reserve(w);
-        p.quality.reserve(w);
+        p.reserve(w);
         let mut i0 = 0;
         while i0 < w {
             let r = i0..(i0 + RUN).min(w);
@@ -340,15 +335,7 @@ impl BlockPoints {
             // are those written above (each slot below the final cursor holds a kept
             // pixel); `m <= n` fits in the row's reserve, of which the earlier runs of the
             // row used at most the run's start `i0 - n` slots.
-            unsafe {
-                let n = p.u.len() + m;
-                p.u.set_len(n);
-                p.v.set_len(n);
-                p.x.set_len(n);
-                p.y.set_len(n);
-                p.z.set_len(n);
-                p.quality.set_len(n);
-            }
+            unsafe { p.set_len(p.len() + m) }
         }
     }
 
