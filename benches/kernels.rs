@@ -239,7 +239,7 @@ fn bench_texture(c: &mut Criterion) {
             intensity: (gb.rgb[i].iter().map(|&c| (c * 255.0).round() as f64).sum::<f64>()) / (3.0 * 255.0),
         })
         .collect();
-    let frame = TextureFrame::from_pixels(w, gb.height as usize, &pixels, 1.5).unwrap();
+    let frame = TextureFrame::from_pixels(w, gb.height as usize, &pixels, 1.5, 0.05).unwrap();
     let normals: Vec<[f64; 3]> = faceflow_nodes::register::kernel::fit::vertex_normals(&v, &triangles)
         .unwrap()
         .iter()
@@ -253,7 +253,7 @@ fn bench_texture(c: &mut Criterion) {
     let mut g = c.benchmark_group("texture_term");
     g.sample_size(10);
     g.bench_function("frame_512x512_blur_1.5px", |b| {
-        b.iter(|| std::hint::black_box(TextureFrame::from_pixels(w, gb.height as usize, &pixels, 1.5).unwrap()))
+        b.iter(|| std::hint::black_box(TextureFrame::from_pixels(w, gb.height as usize, &pixels, 1.5, 0.05).unwrap()))
     });
     let name = format!("refine_ict_{}_vertices_6_iterations", v.len());
     g.bench_function(&name, |b| {

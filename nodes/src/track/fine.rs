@@ -89,7 +89,7 @@ impl Op for TrackFine {
          A frame whose fit keeps too few inliers is flagged in `quality` and keeps its starting mesh."
     }
     fn version(&self) -> u32 {
-        7
+        8
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![
@@ -248,6 +248,7 @@ impl Op for TrackFine {
                     pixels,
                     params: photometric_params(ctx.params)?,
                     blur: ctx.params.f64("texture_blur_px")?,
+                    outlier: ctx.params.f64("texture_outlier")?,
                     edges: photometric::mesh_edges(&faces),
                     before: ctx.params.str("texture_pass")? != "after",
                     after: ctx.params.str("texture_pass")? != "before",
@@ -523,6 +524,8 @@ struct Texture {
     pixels: BTreeMap<(String, u32), Vec<TexturedPixel>>,
     params: PhotometricParams,
     blur: f64,
+    /// Impulse threshold of the texture (intensity); 0 keeps every pixel.
+    outlier: f64,
     edges: Vec<[u32; 2]>,
     /// Run the pass before the FFD fit, and the one after it.
     before: bool,
@@ -535,7 +538,7 @@ impl Texture {
             .pixels
             .get(&(subject.to_string(), frame))
             .ok_or_else(|| format!("input `points` has no r, g, b for subject {subject} frame {frame}"))?;
-        TextureFrame::from_pixels(self.camera.width as usize, self.camera.height as usize, px, self.blur)
+        TextureFrame::from_pixels(self.camera.width as usize, self.camera.height as usize, px, self.blur, self.outlier)
             .map_err(|e| format!("input `points`, subject {subject} frame {frame}: {e}"))
     }
 
@@ -648,6 +651,17 @@ fn photometric_param_decls() -> Vec<ParamDecl> {
         ParamDecl::new("texture_normal_weight", f(0.0), d.normal_weight, "weight of the correction's normal component (1/mm^2): the FFD fit owns the normal direction"),
         ParamDecl::new("texture_iterations", ParamTy::Int { min: Some(1), max: Some(100) }, d.iterations as i64, "Gauss-Newton iterations of the texture term"),
         ParamDecl::new("texture_blur_px", f(0.0), 1.5, "Gaussian smoothing of the texture (pixels) before it is differentiated"),
+        ParamDecl::new(
+            "texture_outlier",
+            f(0.0),
+            0.05,
+            "impulse threshold (intensity 0..1): before the smoothing, a decoded pixel further than this from all but at \
+             most one of its decoded 8-neighbours gives no intensity and is filled like a dropout (0 keeps every \
+             pixel; edges, corners and one-pixel lines have two or more neighbours like them and are kept). On \
+             paper.toml's textures a few pixels per frame are 0.1-0.57 off their neighbours, against a 99.9th \
+             percentile of 0.008 (median of the 3 x 3 neighbours): blurred into s2's first-frame reference, one \
+             of them dragged the upper lip's vertices up to 1.35 mm off at rest",
+        ),
     ]
 }
 

@@ -84,15 +84,28 @@ pub struct TexturedPixel {
 
 impl TextureFrame {
     /// Builds the frame from its decoded pixels (pixels outside the image are an
-    /// error). The intensity is smoothed by a normalised Gaussian of `sigma_px`
-    /// pixels over the decoded pixels only (undecoded pixels neither contribute nor
-    /// receive), then differentiated by central differences.
-    pub fn from_pixels(width: usize, height: usize, pixels: &[TexturedPixel], sigma_px: f64) -> Result<Self, String> {
+    /// error). A decoded pixel unlike all but at most one of its decoded 8-neighbours
+    /// (at least four of them; unlike: intensities more than `outlier` apart) is an
+    /// impulse and gives no intensity: it keeps its depth and is filled from around it like a
+    /// dropout (`outlier` = 0 keeps every pixel). The intensity is then smoothed by a
+    /// normalised Gaussian of `sigma_px` pixels over the decoded pixels only
+    /// (undecoded pixels neither contribute nor receive), then differentiated by
+    /// central differences.
+    pub fn from_pixels(
+        width: usize,
+        height: usize,
+        pixels: &[TexturedPixel],
+        sigma_px: f64,
+        outlier: f64,
+    ) -> Result<Self, String> {
         if width == 0 || height == 0 {
             return Err("the texture frame has no pixels".into());
         }
         if !(sigma_px.is_finite() && sigma_px >= 0.0) {
             return Err(format!("smoothing sigma {sigma_px} px must be finite and >= 0"));
+        }
+        if !(outlier.is_finite() && outlier >= 0.0) {
+            return Err(format!("impulse threshold {outlier} must be finite and >= 0"));
         }
         let n = width * height;
         let mut raw = vec![0.0f32; n];
@@ -111,18 +124,27 @@ impl TextureFrame {
             mask[i] = 1.0;
             depth[i] = p.z as f32;
         }
+        // The pixels that give an intensity: decoded and not an impulse.
+        let (raw, imask) = if outlier > 0.0 {
+            let impulse = impulses(&raw, &mask, width, height, outlier as f32);
+            let raw: Vec<f32> = raw.iter().zip(&impulse).map(|(&r, &x)| if x { 0.0 } else { r }).collect();
+            let imask: Vec<f32> = mask.iter().zip(&impulse).map(|(&m, &x)| if x { 0.0 } else { m }).collect();
+            (raw, imask)
+        } else {
+            (raw, mask.clone())
+        };
         // Normalised convolution: `support` is the fraction of the kernel's weight on
         // decoded pixels, so one- and two-pixel dropouts are filled from around them.
         let (value, support) = if sigma_px > 0.0 {
             // `raw` is already zero off the decoded pixels.
             let num = blur(&raw, width, height, sigma_px);
-            let den = blur(&mask, width, height, sigma_px);
+            let den = blur(&imask, width, height, sigma_px);
             let full = blur(&vec![1.0f32; n], width, height, sigma_px);
             let value = num.iter().zip(&den).map(|(a, b)| if *b > 1e-6 { a / b } else { 0.0 }).collect();
             let support = den.iter().zip(&full).map(|(d, f)| d / f).collect();
             (value, support)
         } else {
-            (raw, mask.clone())
+            (raw, imask)
         };
         // Depth of undecoded pixels: the mean over the decoded ones of their 3 x 3
         // neighbourhood (a dropout inside the surface), else none.
@@ -200,6 +222,40 @@ impl TextureFrame {
         let near = (u.round() as usize).min(self.width - 1) + (v.round() as usize).min(self.height - 1) * self.width;
         Some((val, g, self.depth[near] as f64))
     }
+}
+
+/// Which decoded pixels (`mask` > 0) are impulses: of their decoded 8-neighbours, of
+/// which there are at least four, at most one lies within `threshold` of their
+/// intensity. Unlike a median test this keeps sharp structure: a step edge, a corner
+/// of a bright patch and a line one pixel wide all have two or more neighbours like
+/// them. A pixel with fewer than four decoded neighbours is kept (too little to judge).
+fn impulses(raw: &[f32], mask: &[f32], width: usize, height: usize, threshold: f32) -> Vec<bool> {
+    (0..raw.len())
+        .into_par_iter()
+        .map(|i| {
+            if mask[i] <= 0.0 {
+                return false;
+            }
+            let (x, y) = ((i % width) as isize, (i / width) as isize);
+            let (mut decoded, mut alike) = (0, 0);
+            for dy in -1..=1isize {
+                for dx in -1..=1isize {
+                    let (xx, yy) = (x + dx, y + dy);
+                    if (dx, dy) == (0, 0) || xx < 0 || yy < 0 || xx as usize >= width || yy as usize >= height {
+                        continue;
+                    }
+                    let j = yy as usize * width + xx as usize;
+                    if mask[j] > 0.0 {
+                        decoded += 1;
+                        if (raw[j] - raw[i]).abs() <= threshold {
+                            alike += 1;
+                        }
+                    }
+                }
+            }
+            decoded >= 4 && alike <= 1
+        })
+        .collect()
 }
 
 /// Separable Gaussian blur (kernel truncated at 3 sigma, zero outside the image).
@@ -646,8 +702,8 @@ mod tests {
 
     fn setup(slid: bool) -> Scene {
         let cam = Rig::default_synthetic().camera;
-        let f0 = TextureFrame::from_pixels(512, 512, &view(&cam, false), 1.5).unwrap();
-        let f1 = TextureFrame::from_pixels(512, 512, &view(&cam, slid), 1.5).unwrap();
+        let f0 = TextureFrame::from_pixels(512, 512, &view(&cam, false), 1.5, 0.05).unwrap();
+        let f1 = TextureFrame::from_pixels(512, 512, &view(&cam, slid), 1.5, 0.05).unwrap();
         let (v, f) = grid();
         let normals = vec![[0.0, 0.0, -1.0]; v.len()];
         (cam, f0, f1, v, f, normals)
@@ -709,7 +765,7 @@ mod tests {
     fn fills_single_pixel_dropouts_but_not_large_holes() {
         let cam = Rig::default_synthetic().camera;
         let mut px = view(&cam, false);
-        let full = TextureFrame::from_pixels(512, 512, &px, 1.5).unwrap();
+        let full = TextureFrame::from_pixels(512, 512, &px, 1.5, 0.05).unwrap();
         // Drop every 7th pixel, and a 20 x 20 pixel hole around the image centre.
         px = px
             .into_iter()
@@ -717,7 +773,7 @@ mod tests {
             .filter(|(i, p)| i % 7 != 3 && !(p.u.abs_diff(256) < 10 && p.v.abs_diff(256) < 10))
             .map(|(_, p)| p)
             .collect();
-        let holed = TextureFrame::from_pixels(512, 512, &px, 1.5).unwrap();
+        let holed = TextureFrame::from_pixels(512, 512, &px, 1.5, 0.05).unwrap();
         let (a, b) = (full.sample([230.3, 240.6]).unwrap(), holed.sample([230.3, 240.6]).unwrap());
         assert!((a.0 - b.0).abs() < 2e-3, "intensity {} vs {}", a.0, b.0);
         assert!(holed.sample([256.2, 255.7]).is_none(), "the hole's centre has no texture");
@@ -726,10 +782,10 @@ mod tests {
     #[test]
     fn bad_input_is_an_error() {
         let px = [TexturedPixel { u: 600, v: 3, z: Z, intensity: 0.5 }];
-        assert!(TextureFrame::from_pixels(512, 512, &px, 1.5).unwrap_err().contains("outside"));
+        assert!(TextureFrame::from_pixels(512, 512, &px, 1.5, 0.05).unwrap_err().contains("outside"));
         let px = [TexturedPixel { u: 6, v: 3, z: f64::NAN, intensity: 0.5 }];
-        assert!(TextureFrame::from_pixels(512, 512, &px, 1.5).unwrap_err().contains("non-finite"));
-        assert!(TextureFrame::from_pixels(512, 512, &[], f64::NAN).is_err());
+        assert!(TextureFrame::from_pixels(512, 512, &px, 1.5, 0.05).unwrap_err().contains("non-finite"));
+        assert!(TextureFrame::from_pixels(512, 512, &[], f64::NAN, 0.05).is_err());
         let (cam, f0, _, v, f, normals) = setup(false);
         let p = PhotometricParams::default();
         let refs = reference(&cam, &f0, &v, &normals, &p);
@@ -739,5 +795,63 @@ mod tests {
         assert!(e.contains("edge"), "{e}");
         let bad = PhotometricParams { min_cos: 1.5, ..p };
         assert!(refine(&cam, &f0, &v, &normals, &refs, &[], &bad).is_err());
+    }
+
+    /// A 40 x 40 decoded patch: a smooth ramp, a 0.3 step edge down its middle and a
+    /// bright 6 x 6 square, with `impulses` pixels set to 0.95.
+    fn impulse_patch(impulses: &[(u32, u32)]) -> Vec<TexturedPixel> {
+        let mut px = Vec::new();
+        for v in 100..140u32 {
+            for u in 100..140u32 {
+                let mut i = 0.3 + 0.002 * (u as f64 - 100.0) + if u >= 120 { 0.3 } else { 0.0 };
+                if (105..111).contains(&u) && (125..131).contains(&v) {
+                    i += 0.25;
+                }
+                if impulses.contains(&(u, v)) {
+                    i = 0.95;
+                }
+                px.push(TexturedPixel { u, v, z: Z, intensity: i });
+            }
+        }
+        px
+    }
+
+    #[test]
+    fn impulse_pixels_give_no_intensity_and_edges_keep_theirs() {
+        let hits = [(110, 110), (111, 110), (130, 132)];
+        let clean = impulse_patch(&[]);
+        let dirty = impulse_patch(&hits);
+        let mut decoded = vec![0.0f32; 512 * 512];
+        let mut raw = vec![0.0f32; 512 * 512];
+        for p in &dirty {
+            decoded[(p.v * 512 + p.u) as usize] = 1.0;
+            raw[(p.v * 512 + p.u) as usize] = p.intensity as f32;
+        }
+        // Exactly the impulses are found, also the two side by side; neither the step
+        // edge nor the square's corners and sides are (a 3 x 3 median test flags the
+        // corners).
+        let found = impulses(&raw, &decoded, 512, 512, 0.05);
+        let flagged: Vec<(u32, u32)> =
+            (0..found.len()).filter(|&i| found[i]).map(|i| ((i % 512) as u32, (i / 512) as u32)).collect();
+        assert_eq!(flagged, vec![(110, 110), (111, 110), (130, 132)]);
+        // Filled from around them: the smoothed frame with the impulses matches the clean
+        // one there; without the test it does not.
+        let c = TextureFrame::from_pixels(512, 512, &clean, 1.5, 0.05).unwrap();
+        let d = TextureFrame::from_pixels(512, 512, &dirty, 1.5, 0.05).unwrap();
+        let kept = TextureFrame::from_pixels(512, 512, &dirty, 1.5, 0.0).unwrap();
+        for &(u, v) in &hits {
+            let at = [u as f64, v as f64];
+            let (a, b, k) = (c.sample(at).unwrap().0, d.sample(at).unwrap().0, kept.sample(at).unwrap().0);
+            // The filled value is the ramp's to 1e-4 (0.3 texture_sigma); the kept impulse,
+            // blurred, is 0.02-0.08 off (70-270 texture_sigma).
+            assert!((a - b).abs() < 1e-3, "({u}, {v}): clean {a}, filled {b}");
+            assert!((k - a).abs() > 0.015, "({u}, {v}): without the test the impulse stays ({k} against {a})");
+        }
+        // Far from the impulses the frames agree exactly, edge and square included.
+        for at in [[118.0, 120.0], [121.0, 120.0], [105.0, 125.0], [110.5, 130.5], [135.0, 105.0]] {
+            assert_eq!(c.sample(at).unwrap().0, d.sample(at).unwrap().0, "{at:?}");
+        }
+        assert!(TextureFrame::from_pixels(512, 512, &clean, 1.5, f64::NAN).is_err());
+        assert!(TextureFrame::from_pixels(512, 512, &clean, 1.5, -1.0).is_err());
     }
 }
