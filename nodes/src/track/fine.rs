@@ -16,6 +16,7 @@ use crate::rig::Camera;
 use crate::track::kernel::photometric::{self, PhotometricParams, TextureFrame, TexturedPixel};
 use crate::track::kernel::slide::slide_gates;
 use crate::track::kernel::smooth::smooth_corrections;
+use crate::track::kernel::surface::project_onto_scan;
 
 /// Reads a `stencils` table: one (parent, weight) list per fine vertex, in vertex order.
 pub fn read_stencils(batch: &arrow_array::RecordBatch, port: &str) -> Result<Vec<Vec<(u32, f64)>>, OpError> {
@@ -82,14 +83,16 @@ impl Op for TrackFine {
          (model-based optical flow, after the image term of the paper's coarse tracker [GVM03]; docs/tracking.md) \
          corrects the start before the fit and the fit's result after it, so that every visible vertex keeps the \
          texture intensity it had in the first frame: the distance data cannot see the skin sliding along itself. \
-         Once every frame is fitted, each frame's non-rigid correction (fitted minus carried coarse, its rigid part \
+         Last, every vertex the scan measured moves along the normal of its nearest decoded point's local plane onto \
+         it (`surface_max_mm`): the shape detail the FFD's cells are too coarse for, without moving the vertex along \
+         the skin. Once every frame is fitted, each frame's non-rigid correction (fitted minus carried coarse, its rigid part \
          kept per frame) is averaged with its neighbours' over time, per vertex and only among frames where \
          neither the coarse tracker nor the fit moved the vertex (a bilateral filter in time: `smooth_*`), which \
          takes out the per-frame noise of the fit and the texture term without smoothing the coarse motion. \
          A frame whose fit keeps too few inliers is flagged in `quality` and keeps its starting mesh."
     }
     fn version(&self) -> u32 {
-        8
+        9
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![
@@ -161,6 +164,7 @@ impl Op for TrackFine {
             ),
         ];
         p.extend(photometric_param_decls());
+        p.push(surface_param_decl());
         p.extend(ffd_param_decls(2, 5));
         p
     }
@@ -224,6 +228,7 @@ impl Op for TrackFine {
         let smooth = ctx.params.f64("smooth_frames")?;
         let smooth_shape = ctx.params.f64("smooth_shape_mm")?;
         let smooth_fit = ctx.params.f64("smooth_fit_mm")?;
+        let surface_max = ctx.params.f64("surface_max_mm")?;
         let slide = Slide {
             weight: ctx.params.f64("slide_weight")?,
             sigma: ctx.params.f64("slide_gate_mm")?,
@@ -355,7 +360,7 @@ impl Op for TrackFine {
                         }
                         // The FFD fit slides the surface along itself too: the texture
                         // term's second pass takes that back.
-                        match (tex_in, &tex_frame) {
+                        let (v, q) = match (tex_in, &tex_frame) {
                             (Some((t, refs)), Some(Ok(tf))) if t.after => {
                                 match t.refine(tf, &r.vertices, &faces, refs) {
                                     Ok((v, rep)) => (v, FrameQuality { texture_after: Some(rep), ..q }),
@@ -363,7 +368,10 @@ impl Op for TrackFine {
                                 }
                             }
                             _ => (r.vertices, q),
-                        }
+                        };
+                        // Last, the detail the smooth FFD cannot bend to: every measured
+                        // vertex onto the scan's local plane, along its normal.
+                        (project_onto_scan(&v, &sd, surface_max).0, q)
                     }
                     Err(e) => (start, FrameQuality { note: e.to_string(), ..FrameQuality::failed() }),
                 }
@@ -616,6 +624,20 @@ pub fn read_texture_pixels(
         }));
     }
     Ok(out)
+}
+
+fn surface_param_decl() -> ParamDecl {
+    ParamDecl::new(
+        "surface_max_mm",
+        ParamTy::Float { min: Some(0.0), max: None },
+        1.0,
+        "after the FFD fit and the texture term, every vertex the scan measured moves along the normal of its nearest \
+         decoded point's local plane (the principal plane of 12 points) onto it: the FFD's 20 mm cells follow the \
+         face's shape to about 0.08 mm, the scan's planes to a fraction of its 0.03 mm noise. Only where both that \
+         plane's distance and the nearest point's are at most this (mm) and the point is not on a rim or across a \
+         hole; 0 turns the step off. paper.toml: fine drift 0.164 -> 0.108 mm, first frame 0.114 -> 0.052 mm, \
+         mean distance to the truth surface 0.124 -> 0.053 mm (0.5: 0.120 mm)",
+    )
 }
 
 fn photometric_param_decls() -> Vec<ParamDecl> {

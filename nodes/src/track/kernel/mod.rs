@@ -20,6 +20,7 @@ pub mod rig;
 pub mod sequence;
 pub mod slide;
 pub mod smooth;
+pub mod surface;
 pub mod synthetic;
 
 #[cfg(test)]

@@ -1,0 +1,150 @@
+//! The fine stage's last step on a frame: every vertex onto the scan along the
+//! scan's local normal.
+//!
+//! The FFD fit bends the mesh smoothly, with cells of 20 mm in the tracker, so
+//! it follows the scan's shape only to within a tenth of a millimetre or so
+//! where the subject's face differs from the generic model in small detail. The
+//! scan itself is much closer to the face than that: each point's local plane
+//! (the principal plane of its 12 nearest decoded points, see
+//! [`ScanDistance`]) averages the decoding noise of a dozen pixels. So, once the
+//! FFD fit and the texture term have placed the mesh, each vertex is moved
+//! along the normal of its nearest point's plane onto that plane. The motion is
+//! along the normal only: where on the skin a vertex lies (its correspondence)
+//! is what the FFD fit and the texture term decided.
+//!
+//! A vertex moves only where the scan measured it: its nearest point is not on
+//! the rim of the scan or of a hole, its foot point is on the data
+//! ([`ScanMatch::usable`]), and both the plane distance and the distance to
+//! that nearest point are at most `max_mm`. A vertex over a hole, or farther
+//! from the scan than the tracker's own error, keeps its place.
+
+use crate::register::kernel::distance::ScanDistance;
+
+/// What [`project_onto_scan`] did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SurfaceReport {
+    /// Vertices moved onto the scan.
+    pub moved: usize,
+    /// Mean distance they moved (mm); 0 when none moved.
+    pub mean_move: f64,
+}
+
+/// Moves every vertex of `vertices` that the scan measured (see the module
+/// documentation) along its nearest point's plane normal onto that plane.
+/// `max_mm` <= 0 moves none.
+pub fn project_onto_scan(vertices: &[[f64; 3]], scan: &ScanDistance, max_mm: f64) -> (Vec<[f64; 3]>, SurfaceReport) {
+    if max_mm.is_nan() || max_mm <= 0.0 {
+        return (vertices.to_vec(), SurfaceReport { moved: 0, mean_move: 0.0 });
+    }
+    let matches = scan.query_many(vertices);
+    let mut out = Vec::with_capacity(vertices.len());
+    let (mut moved, mut sum) = (0usize, 0.0f64);
+    for (x, m) in vertices.iter().zip(&matches) {
+        if m.usable() && m.signed.is_finite() && m.signed.abs() <= max_mm && m.euclidean <= max_mm {
+            let d = m.signed;
+            out.push([x[0] - d * m.normal.x, x[1] - d * m.normal.y, x[2] - d * m.normal.z]);
+            moved += 1;
+            sum += d.abs();
+        } else {
+            out.push(*x);
+        }
+    }
+    let mean_move = if moved > 0 { sum / moved as f64 } else { 0.0 };
+    (out, SurfaceReport { moved, mean_move })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::register::kernel::distance::ScanDistanceParams;
+
+    /// Deterministic noise in [-1, 1].
+    fn noise(i: usize) -> f64 {
+        let x = ((i as f64 + 0.5) * 12.9898).sin() * 43_758.545_3;
+        2.0 * (x - x.floor()) - 1.0
+    }
+
+    /// A sphere cap of radius `r` centred at (0, 0, 600 + r), sampled on a 0.3 mm
+    /// grid in x, y, with noise of up to `amp` mm along z; points within 4 mm of
+    /// (8, 0) are left out (a hole).
+    fn cap(r: f64, amp: f64) -> Vec<[f64; 3]> {
+        let mut pts = Vec::new();
+        let mut k = 0;
+        for j in -100..=100 {
+            for i in -100..=100 {
+                let (x, y) = (0.3 * i as f64, 0.3 * j as f64);
+                if (x - 8.0).hypot(y) < 4.0 {
+                    continue;
+                }
+                let z = 600.0 + r - (r * r - x * x - y * y).sqrt();
+                pts.push([x, y, z + amp * noise(k)]);
+                k += 1;
+            }
+        }
+        pts
+    }
+
+    /// The point of the sphere at (x, y) moved `off` mm along the outward normal.
+    fn on_sphere(r: f64, x: f64, y: f64, off: f64) -> [f64; 3] {
+        let c = [0.0, 0.0, 600.0 + r];
+        let z = 600.0 + r - (r * r - x * x - y * y).sqrt();
+        let d = [x - c[0], y - c[1], z - c[2]];
+        let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        [x + off * d[0] / l, y + off * d[1] / l, z + off * d[2] / l]
+    }
+
+    fn sphere_error(r: f64, p: [f64; 3]) -> f64 {
+        let c = [0.0, 0.0, 600.0 + r];
+        ((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2)).sqrt() - r
+    }
+
+    #[test]
+    fn measured_vertices_land_on_the_surface_along_its_normal_and_others_stay() {
+        let r = 80.0;
+        // Noise of up to 0.05 mm per point (RMS 0.029, as the capture's depth).
+        let scan = ScanDistance::build(&cap(r, 0.05), &ScanDistanceParams::default()).unwrap();
+        let mut v = Vec::new();
+        let mut offs = Vec::new();
+        for j in -4..=4 {
+            for i in -4..=4 {
+                let (x, y) = (-12.0 + 2.0 * i as f64, 2.5 * j as f64);
+                let off = 0.4 * noise(1000 + v.len());
+                v.push(on_sphere(r, x, y, off));
+                offs.push(off);
+            }
+        }
+        let n_measured = v.len();
+        v.push(on_sphere(r, -5.0, 5.0, 1.6)); // farther than max_mm
+        v.push(on_sphere(r, 8.0, 0.0, 0.2)); // over the hole
+        let (out, rep) = project_onto_scan(&v, &scan, 1.0);
+        assert_eq!(rep.moved, n_measured, "{rep:?}");
+        let before: f64 = offs.iter().map(|o| o.abs()).sum::<f64>() / n_measured as f64;
+        assert!((rep.mean_move - before).abs() < 0.02, "{rep:?} against {before}");
+        // On the surface to a fraction of the points' noise: the plane through 12
+        // points' centroid has about 0.029 / sqrt(12) = 0.008 mm of it (the sphere's
+        // sag over the neighbourhood is 1e-4 mm). So the RMS over the 81 vertices is
+        // below half the points' RMS, and no vertex is 4 of those sigmas off.
+        let errs: Vec<f64> = out[..n_measured].iter().map(|b| sphere_error(r, *b)).collect();
+        let rms = (errs.iter().map(|e| e * e).sum::<f64>() / n_measured as f64).sqrt();
+        assert!(rms < 0.015, "RMS {rms} mm off the sphere after the step");
+        for (k, (a, b)) in v.iter().zip(&out).enumerate().take(n_measured) {
+            let e = errs[k];
+            assert!(e.abs() < 0.035, "vertex {k}: {e} mm off the sphere after, {} before", offs[k]);
+            // Along the normal: the vertex keeps its place on the sphere (the move's
+            // part across the radius is what the plane's normal is off by, times
+            // the move: a few hundredths of a millimetre at most).
+            let c = [0.0, 0.0, 600.0 + r];
+            let rad = [a[0] - c[0], a[1] - c[1], a[2] - c[2]];
+            let l = (rad[0] * rad[0] + rad[1] * rad[1] + rad[2] * rad[2]).sqrt();
+            let m = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+            let along = (m[0] * rad[0] + m[1] * rad[1] + m[2] * rad[2]) / l;
+            let across = ((m[0] * m[0] + m[1] * m[1] + m[2] * m[2]) - along * along).max(0.0).sqrt();
+            assert!(across < 0.03, "vertex {k} slid {across} mm along the surface (moved {along} along it)");
+        }
+        assert_eq!(out[n_measured], v[n_measured], "a vertex farther than max_mm stays");
+        assert_eq!(out[n_measured + 1], v[n_measured + 1], "a vertex over the hole stays");
+        let (same, none) = project_onto_scan(&v, &scan, 0.0);
+        assert_eq!(same, v);
+        assert_eq!(none, SurfaceReport { moved: 0, mean_move: 0.0 });
+    }
+}
