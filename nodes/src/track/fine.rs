@@ -16,7 +16,7 @@ use crate::rig::Camera;
 use crate::track::kernel::photometric::{self, PhotometricParams, TextureFrame, TexturedPixel};
 use crate::track::kernel::slide::slide_gates;
 use crate::track::kernel::smooth::smooth_corrections;
-use crate::track::kernel::surface::project_onto_scan;
+use crate::track::kernel::surface::{foot_on_scan, project_onto_scan};
 
 /// Reads a `stencils` table: one (parent, weight) list per fine vertex, in vertex order.
 pub fn read_stencils(batch: &arrow_array::RecordBatch, port: &str) -> Result<Vec<Vec<(u32, f64)>>, OpError> {
@@ -456,17 +456,14 @@ impl Op for TrackFine {
 /// (point-to-plane foot point); features over a hole or the scan's rim, or farther than
 /// 5 mm, are left unconstrained.
 fn project_features(start: &[[f64; 3]], features: &[usize], sd: &ScanDistance) -> Vec<(usize, [f64; 3])> {
-    let mut out = Vec::new();
-    for &v in features {
-        let p = start[v];
-        let m = sd.query(&nalgebra::Vector3::new(p[0], p[1], p[2]));
-        if m.at_boundary || m.off_surface || m.signed.abs() > 5.0 {
-            continue;
-        }
-        let q = nalgebra::Vector3::new(p[0], p[1], p[2]) - m.normal * m.signed;
-        out.push((v, [q[0], q[1], q[2]]));
-    }
-    out
+    features
+        .iter()
+        .filter_map(|&v| {
+            let p = start[v];
+            let m = sd.query(&nalgebra::Vector3::new(p[0], p[1], p[2]));
+            foot_on_scan(p, &m, 5.0, f64::INFINITY).map(|q| (v, q))
+        })
+        .collect()
 }
 
 /// The sliding gate's parameters (`slide_*`).

@@ -125,14 +125,15 @@ impl TextureFrame {
             depth[i] = p.z as f32;
         }
         // The pixels that give an intensity: decoded and not an impulse.
-        let (raw, imask) = if outlier > 0.0 {
-            let impulse = impulses(&raw, &mask, width, height, outlier as f32);
-            let raw: Vec<f32> = raw.iter().zip(&impulse).map(|(&r, &x)| if x { 0.0 } else { r }).collect();
-            let imask: Vec<f32> = mask.iter().zip(&impulse).map(|(&m, &x)| if x { 0.0 } else { m }).collect();
-            (raw, imask)
-        } else {
-            (raw, mask.clone())
-        };
+        let mut imask = mask.clone();
+        if outlier > 0.0 {
+            for (i, impulse) in impulses(&raw, &mask, width, height, outlier as f32).into_iter().enumerate() {
+                if impulse {
+                    raw[i] = 0.0;
+                    imask[i] = 0.0;
+                }
+            }
+        }
         // Normalised convolution: `support` is the fraction of the kernel's weight on
         // decoded pixels, so one- and two-pixel dropouts are filled from around them.
         let (value, support) = if sigma_px > 0.0 {

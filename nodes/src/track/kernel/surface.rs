@@ -18,7 +18,7 @@
 //! that nearest point are at most `max_mm`. A vertex over a hole, or farther
 //! from the scan than the tracker's own error, keeps its place.
 
-use crate::register::kernel::distance::ScanDistance;
+use crate::register::kernel::distance::{ScanDistance, ScanMatch};
 
 /// What [`project_onto_scan`] did.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -27,6 +27,15 @@ pub struct SurfaceReport {
     pub moved: usize,
     /// Mean distance they moved (mm); 0 when none moved.
     pub mean_move: f64,
+}
+
+/// The foot of `x` on the plane of its match `m` (the query of `x`), when the scan
+/// measured it there: the match is usable (no rim, not across a hole), its distance
+/// is finite and at most `max_signed`, and the nearest point is within `max_euclidean`.
+pub fn foot_on_scan(x: [f64; 3], m: &ScanMatch, max_signed: f64, max_euclidean: f64) -> Option<[f64; 3]> {
+    let d = m.signed;
+    (m.usable() && d.is_finite() && d.abs() <= max_signed && m.euclidean <= max_euclidean)
+        .then(|| [x[0] - d * m.normal.x, x[1] - d * m.normal.y, x[2] - d * m.normal.z])
 }
 
 /// Moves every vertex of `vertices` that the scan measured (see the module
@@ -40,13 +49,13 @@ pub fn project_onto_scan(vertices: &[[f64; 3]], scan: &ScanDistance, max_mm: f64
     let mut out = Vec::with_capacity(vertices.len());
     let (mut moved, mut sum) = (0usize, 0.0f64);
     for (x, m) in vertices.iter().zip(&matches) {
-        if m.usable() && m.signed.is_finite() && m.signed.abs() <= max_mm && m.euclidean <= max_mm {
-            let d = m.signed;
-            out.push([x[0] - d * m.normal.x, x[1] - d * m.normal.y, x[2] - d * m.normal.z]);
-            moved += 1;
-            sum += d.abs();
-        } else {
-            out.push(*x);
+        match foot_on_scan(*x, m, max_mm, max_mm) {
+            Some(q) => {
+                out.push(q);
+                moved += 1;
+                sum += m.signed.abs();
+            }
+            None => out.push(*x),
         }
     }
     let mean_move = if moved > 0 { sum / moved as f64 } else { 0.0 };
