@@ -482,6 +482,15 @@ fn a_texture_term_on_points_without_colour() {
         e.contains("input `capture` is connected for the texture term, but input `points` has no r, g, b columns"),
         "{e}"
     );
+    // track.coarse's image term reads the same columns and names its own switch.
+    let e = faceflow_nodes::track::coarse::read_image_pixels(&cols(false), "points", &scans(&cols(false)))
+        .unwrap_err()
+        .message;
+    assert!(
+        e.contains("input `capture` is connected for track.coarse's image term, but input `points` has no r, g, b")
+            && e.contains("image_weight = 0"),
+        "{e}"
+    );
     let px = read_texture_pixels(&cols(true), "points", &scans(&cols(true))).unwrap();
     let f0 = &px[&("s1".to_string(), 0)];
     assert_eq!(f0.len(), 2);

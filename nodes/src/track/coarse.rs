@@ -6,6 +6,8 @@ use rayon::prelude::*;
 
 use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Partition, PortDecl, RunCtx};
 
+use super::kernel::fit::{ImageParams, ImageTerm};
+use super::kernel::photometric::{PhotometricParams, TextureFrame};
 use super::kernel::rig::{CoarseRig, RigModel, PARAMS};
 use super::kernel::sequence::{FrameResult, FrameStatus, TrackConfig, Tracker};
 use crate::face::kernel::REGION_NAMES;
@@ -51,6 +53,22 @@ pub fn read_region_weights(batch: &arrow_array::RecordBatch, port: &str, level: 
     Ok(out)
 }
 
+/// Every frame's decoded pixels with their intensity, for the image term: an error
+/// naming the port and the way out when the points carry no colour.
+pub fn read_image_pixels(
+    batch: &arrow_array::RecordBatch,
+    port: &str,
+    scans: &BTreeMap<String, Vec<crate::register::op::ScanFrame>>,
+) -> Result<BTreeMap<(String, u32), Vec<super::kernel::photometric::TexturedPixel>>, OpError> {
+    if batch.column_by_name("r").is_none() {
+        return Err(OpError::new(format!(
+            "input `capture` is connected for track.coarse's image term, but input `{port}` has no r, g, b columns \
+             (decode with `textures` connected, or set image_weight = 0)"
+        )));
+    }
+    super::fine::read_texture_pixels(batch, port, scans)
+}
+
 impl Op for TrackCoarse {
     fn name(&self) -> &'static str {
         "track.coarse"
@@ -63,13 +81,18 @@ impl Op for TrackCoarse {
          pose. Every frame is fitted by Levenberg-Marquardt on robust point-to-plane distances to the frame's scan, \
          starting from the last good frame with a temporal prior; a frame that cannot be fitted (too few inliers, \
          residual too large, a pose jump) is flagged `lost`, keeps the last good solution, and the next frame \
-         re-acquires (pose first, then everything). The parameters are the tracker's own, not the synthetic data's ICT shapes."
+         re-acquires (pose first, then everything). With `capture` connected (for its calibration) and points that \
+         carry r, g, b, the fit has the image term of the paper's coarse tracker [GVM03] as well: model-based optical \
+         flow, every fit vertex keeps the texture intensity it had in the first frame, which the distance data cannot \
+         see when the skin slides along itself (v5; docs/tracking.md). The parameters are the tracker's own, not the \
+         synthetic data's ICT shapes."
     }
     fn version(&self) -> u32 {
-        3
+        5
     }
     fn params(&self) -> Vec<ParamDecl> {
         let d = TrackConfig::default();
+        let di = ImageParams::default();
         vec![
             ParamDecl::new(
                 "temporal_weight",
@@ -101,6 +124,40 @@ impl Op for TrackCoarse {
                 d.fit.max_distance,
                 "matches farther than this from the scan are rejected (mm)",
             ),
+            ParamDecl::new(
+                "image_weight",
+                ParamTy::Float { min: Some(0.0), max: None },
+                di.weight,
+                "with `capture` connected: weight of the image term (model-based optical flow) against the \
+                 point-to-plane term, both averaged over the fit vertices; 0 turns it off",
+            ),
+            ParamDecl::new(
+                "image_sigma",
+                ParamTy::Float { min: Some(1e-6), max: None },
+                di.sigma,
+                "intensity (0..1) per unit of the image term's residual (Huber threshold 2, residuals beyond 10 \
+                 left out of a step)",
+            ),
+            ParamDecl::new(
+                "image_depth_mm",
+                ParamTy::Float { min: Some(1e-3), max: None },
+                di.depth_tolerance,
+                "a vertex takes part in the image term only where the decoded depth at its pixel is within this of its \
+                 own (mm): off the surface, a vertex's projection moves over the skin as the head turns",
+            ),
+            ParamDecl::new(
+                "image_blur_px",
+                ParamTy::Float { min: Some(0.0), max: None },
+                2.0,
+                "Gaussian smoothing of the texture (pixels) before it is differentiated",
+            ),
+            ParamDecl::new(
+                "image_outlier",
+                ParamTy::Float { min: Some(0.0), max: None },
+                0.05,
+                "impulse threshold of the texture (intensity 0..1; as track.fine's texture_outlier): a decoded pixel \
+                 further than this from all but at most one of its decoded 8-neighbours gives no intensity",
+            ),
         ]
     }
     fn inputs(&self) -> Vec<PortDecl> {
@@ -119,6 +176,12 @@ impl Op for TrackCoarse {
             PortDecl::new("faces", "faces", "coarse triangles (face.model `coarse_faces`)").whole(),
             PortDecl::new("regions", "regions", "region weights (face.model `regions`)").whole(),
             PortDecl::new("features", "feature_points", "feature points (face.model `features`)").whole(),
+            PortDecl::optional(
+                "capture",
+                "capture",
+                "the capture, for its camera calibration: with it, and `points` carrying r, g, b (fringe.decode with \
+                 `textures`), the fit has the image term (`image_*`)",
+            ),
         ]
     }
     fn outputs(&self) -> Vec<PortDecl> {
@@ -153,6 +216,31 @@ impl Op for TrackCoarse {
         cfg.fit.max_distance = ctx.params.f64("max_distance_mm")?;
         cfg.min_inlier_fraction = ctx.params.f64("min_inlier_fraction")?;
         cfg.max_rms = ctx.params.f64("max_rms_mm")?;
+        let image_params = ImageParams {
+            weight: ctx.params.f64("image_weight")?,
+            sigma: ctx.params.f64("image_sigma")?,
+            depth_tolerance: ctx.params.f64("image_depth_mm")?,
+            ..ImageParams::default()
+        };
+        image_params.validate().map_err(|e| OpError::new(e.to_string()))?;
+        let blur = ctx.params.f64("image_blur_px")?;
+        let outlier = ctx.params.f64("image_outlier")?;
+        let texture = match inputs.opt("capture") {
+            Some(cap) if image_params.weight > 0.0 => {
+                let rig = crate::capture::op::rig_of(cap, "capture")?;
+                let pixels = read_image_pixels(inputs.get("points")?, "points", &scans)?;
+                Some((rig.camera, pixels))
+            }
+            _ => None,
+        };
+        let texture_frame = |s: &str, frame: u32| -> Result<TextureFrame, String> {
+            let (cam, pixels) = texture.as_ref().expect("texture frames are built only with the texture");
+            let px = pixels
+                .get(&(s.to_string(), frame))
+                .ok_or_else(|| format!("input `points` has no r, g, b for subject {s} frame {frame}"))?;
+            TextureFrame::from_pixels(cam.width as usize, cam.height as usize, px, blur, outlier)
+                .map_err(|e| format!("input `points`, subject {s} frame {frame}: {e}"))
+        };
         let region_names: Vec<String> = REGION_NAMES.iter().map(|s| s.to_string()).collect();
         let mut rows: Vec<(String, u32, Option<u32>, FrameResult)> = Vec::new();
         for (s, frames) in &scans {
@@ -185,21 +273,64 @@ impl Op for TrackCoarse {
                 feature_points: &features,
             })
             .map_err(|e| OpError::new(format!("subject {s}: coarse rig: {e}")))?;
+            // The image term's reference intensities: the first frame's texture where
+            // the base mesh's coarse vertices fall.
+            let refs: Option<Vec<Option<f64>>> = match (&texture, frames.first()) {
+                (Some((cam, _)), Some(f0)) => {
+                    let tf = texture_frame(s, f0.frame).map_err(OpError::new)?;
+                    let vis = PhotometricParams {
+                        depth_tolerance: image_params.depth_tolerance,
+                        min_cos: image_params.min_cos,
+                        ..PhotometricParams::default()
+                    };
+                    let normals: Vec<[f64; 3]> = rig
+                        .base_normals()
+                        .iter()
+                        .map(|n| {
+                            let m = t.rotation * n;
+                            [m.x, m.y, m.z]
+                        })
+                        .collect();
+                    let r = super::kernel::photometric::reference(cam, &tf, &b[..nc], &normals, &vis);
+                    if r.iter().all(|x| x.is_none()) {
+                        return Err(OpError::new(format!(
+                            "image term: no coarse vertex of subject {s}'s base mesh is visible in frame {}'s \
+                             texture (is `capture` the capture these points were decoded from?)",
+                            f0.frame
+                        )));
+                    }
+                    Some(r)
+                }
+                _ => None,
+            };
             let zero = vec![0.0; PARAMS.len()];
             let mut tracker =
                 Tracker::new(&rig, &zero, &pose, &cfg).map_err(|e| OpError::new(format!("subject {s}: {e}")))?;
             let dparams = ScanDistanceParams::default();
             for (ci, chunk) in frames.chunks(CHUNK).enumerate() {
-                let built: Vec<Result<ScanDistance, String>> = chunk
+                let built: Vec<Result<(ScanDistance, Option<TextureFrame>), String>> = chunk
                     .par_iter()
                     .map(|f| {
                         let pts: Vec<[f64; 3]> = f.points.iter().map(|p| p.xyz).collect();
-                        ScanDistance::build(&pts, &dparams).map_err(|e| e.to_string())
+                        let sd = ScanDistance::build(&pts, &dparams).map_err(|e| e.to_string())?;
+                        let tf = match refs {
+                            Some(_) => Some(texture_frame(s, f.frame)?),
+                            None => None,
+                        };
+                        Ok((sd, tf))
                     })
                     .collect();
                 for (f, scan) in chunk.iter().zip(built) {
                     let r = match scan {
-                        Ok(sd) => tracker.track_frame(&sd),
+                        Ok((sd, tf)) => {
+                            let term = match (&texture, &refs, &tf) {
+                                (Some((cam, _)), Some(r), Some(tf)) => {
+                                    Some(ImageTerm { camera: cam, frame: tf, refs: r, params: &image_params })
+                                }
+                                _ => None,
+                            };
+                            tracker.track_frame_with_image(&sd, term.as_ref())
+                        }
                         Err(e) => tracker.lost_frame(&format!("scan unusable: {e}")),
                     };
                     rows.push((s.clone(), f.frame, f.image, r));

@@ -12,6 +12,16 @@
 //! unit of parameter `k` (so both priors are in mm^2 of feature motion, on
 //! the same scale as the mean squared residual), `p` inside box bounds.
 //!
+//! With an [`ImageTerm`] (the frame's texture and the first frame's intensity at
+//! every rig vertex), the energy gains `lambda (1/|F|) sum_v min(rho_I(r_v), cap_I)`
+//! over the fit vertices with a reference, `r_v = (I(pi(x_v)) - c_v) / sigma`: the
+//! image term of the paper's coarse tracker (optical flow as a model-based cue,
+//! Goldenstein, Vogler and Metaxas 2003). Its Gauss-Newton rows are
+//! `sigma^-1 grad I^T J_pi J_v`; a vertex takes part when it is visible at the
+//! linearisation point (not grazing, the decoded depth at its pixel within the
+//! tolerance of its own) and keeps taking part at the trial point while its pixels
+//! are usable, as an accepted match keeps its status.
+//!
 //! A match is rejected when the nearest scan point is on the rim of the scan
 //! or of a hole, or the query is off the surface (`ScanMatch::usable`), when
 //! `|r| > max_distance`, when the nearest point is farther than
@@ -31,11 +41,80 @@
 
 use crate::register::kernel::distance::{RobustLoss, ScanDistance, ScanMatch};
 use crate::register::kernel::rigid::Similarity;
+use crate::rig::Camera;
+use crate::track::kernel::photometric::{self, TextureFrame};
 use crate::track::kernel::rig::{
     apply_pose_increment, validate_pose, CoarseRig, NUM_PARAMS, NUM_POSE, NUM_VARS, PARAMS,
 };
 use crate::track::kernel::TrackError;
 use nalgebra::{DMatrix, DVector, Vector3};
+use rayon::prelude::*;
+
+/// Weights and limits of the image term (see [`ImageTerm`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImageParams {
+    /// Weight `lambda` of the image term against the point-to-plane term (both
+    /// averaged over the fit vertices). 0 turns the term off.
+    pub weight: f64,
+    /// Intensity (0..1) per unit of residual: `r = (I - c) / sigma`.
+    pub sigma: f64,
+    /// Huber threshold of the image residuals, in units of `sigma`.
+    pub huber: f64,
+    /// A vertex whose residual exceeds this (units of `sigma`) at the
+    /// linearisation point is left out of the step (it costs a constant).
+    pub max_residual: f64,
+    /// A vertex is occluded where the decoded depth at its pixel differs from
+    /// its own by more than this (mm).
+    pub depth_tolerance: f64,
+    /// A vertex is grazing where |cos| between its normal and its camera ray is
+    /// below this.
+    pub min_cos: f64,
+}
+
+impl Default for ImageParams {
+    fn default() -> Self {
+        ImageParams { weight: 1.0, sigma: 0.01, huber: 2.0, max_residual: 10.0, depth_tolerance: 0.5, min_cos: 0.3 }
+    }
+}
+
+impl ImageParams {
+    /// Checks every field.
+    pub fn validate(&self) -> Result<(), TrackError> {
+        let pos = |x: f64| x.is_finite() && x > 0.0;
+        if !(self.weight.is_finite() && self.weight >= 0.0) {
+            return Err(TrackError::BadParameter(format!("image weight must be finite and >= 0, got {}", self.weight)));
+        }
+        if !pos(self.sigma) || !pos(self.huber) || !pos(self.max_residual) || !pos(self.depth_tolerance) {
+            return Err(TrackError::BadParameter(
+                "image sigma, huber, max_residual and depth_tolerance must be finite and > 0".into(),
+            ));
+        }
+        if !(0.0..1.0).contains(&self.min_cos) {
+            return Err(TrackError::BadParameter(format!("image min_cos {} must lie in [0, 1)", self.min_cos)));
+        }
+        Ok(())
+    }
+}
+
+/// The image term of the coarse fit: the model-based optical flow of the
+/// paper's coarse tracker (Goldenstein, Vogler and Metaxas 2003, after DeCarlo
+/// and Metaxas 2000). Every fit vertex with a reference intensity `c_v` (the
+/// first frame's texture where the base mesh's vertex falls) keeps it in this
+/// frame's texture `I`: `lambda (1/|F|) sum_v min(rho((I(pi(x_v)) - c_v) / sigma), cap)`,
+/// with `pi` the calibrated projection and `rho` Huber's loss. The distance data
+/// see the motion along the surface's normals only; this term sees the motion
+/// along the skin, across the texture's iso-lines.
+#[derive(Debug, Clone, Copy)]
+pub struct ImageTerm<'a> {
+    /// The camera that took the texture (its calibration, lens distortion included).
+    pub camera: &'a Camera,
+    /// This frame's texture, smoothed, with its gradient.
+    pub frame: &'a TextureFrame,
+    /// Reference intensity per rig vertex (`None`: not seen in the first frame).
+    pub refs: &'a [Option<f64>],
+    /// Weights and limits.
+    pub params: &'a ImageParams,
+}
 
 /// Which unknowns a fit solves for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -206,6 +285,23 @@ pub struct FitResult {
 struct Lin {
     pos: Vec<[f64; 3]>,
     matches: Vec<ScanMatch>,
+    /// Per fit vertex with a reference whose projection falls on usable pixels.
+    img: Vec<Option<ImageSample>>,
+}
+
+/// The image residual of one fit vertex.
+#[derive(Debug, Clone, Copy)]
+struct ImageSample {
+    /// `(I - c) / sigma`.
+    r: f64,
+    /// Its gradient per pixel.
+    grad: [f64; 2],
+    /// Not grazing, and the decoded depth at its pixel agrees with its own (it
+    /// is not occluded): a residual takes part in a step only when visible at
+    /// the linearisation point, and keeps taking part at the step's trial
+    /// point as long as its pixels are usable (a visibility flip under a small
+    /// motion must not make the energy jump).
+    visible: bool,
 }
 
 struct Ctx<'a> {
@@ -217,13 +313,72 @@ struct Ctx<'a> {
     cos_normal: f64,
     cos_view: f64,
     cap: f64,
+    image: Option<ImageTerm<'a>>,
+    /// Cost of one image residual at `max_residual` (the trimmed loss's cap).
+    img_cap: f64,
 }
 
 impl Ctx<'_> {
     fn eval(&self, params: &[f64], pose: &Similarity) -> Result<Lin, TrackError> {
         let e = self.rig.evaluate(params, pose, Some(self.idx), false)?;
         let matches = self.scan.query_many(&e.vertices);
-        Ok(Lin { pos: e.vertices, matches })
+        let img = match &self.image {
+            None => Vec::new(),
+            Some(t) => {
+                let inv_s = 1.0 / t.params.sigma;
+                let (tol, min_cos) = (t.params.depth_tolerance, t.params.min_cos);
+                self.idx
+                    .par_iter()
+                    .zip(&e.vertices)
+                    .map(|(&v, x)| {
+                        let c = t.refs[v as usize]?;
+                        let uv = t.camera.project(*x)?;
+                        let (val, g, depth) = t.frame.sample(uv)?;
+                        let n = pose.rotation * self.rig.base_normals()[v as usize];
+                        let xv = Vector3::new(x[0], x[1], x[2]);
+                        let cos = n.dot(&xv) / xv.norm();
+                        let visible = cos.abs() >= min_cos && depth.is_finite() && (depth - x[2]).abs() <= tol;
+                        Some(ImageSample { r: (val - c) * inv_s, grad: [g[0] * inv_s, g[1] * inv_s], visible })
+                    })
+                    .collect()
+            }
+        };
+        Ok(Lin { pos: e.vertices, matches, img })
+    }
+
+    /// Which fit vertices' image residuals take part in a step linearised at `lin`.
+    fn accept_image(&self, lin: &Lin) -> Vec<bool> {
+        match &self.image {
+            None => Vec::new(),
+            Some(t) => {
+                lin.img.iter().map(|o| o.is_some_and(|x| x.visible && x.r.abs() <= t.params.max_residual)).collect()
+            }
+        }
+    }
+
+    /// The image term's share of the energy (before the 1/|F|), with the
+    /// decisions `active` of the linearisation point.
+    fn image_cost(&self, lin: &Lin, active: &[bool]) -> f64 {
+        let Some(t) = &self.image else { return 0.0 };
+        let loss = RobustLoss::Huber { k: t.params.huber };
+        let mut s = 0.0;
+        for (row, &a) in active.iter().enumerate() {
+            s += match (a, lin.img.get(row).copied().flatten()) {
+                (true, Some(x)) => loss.rho(x.r).min(self.img_cap),
+                _ => self.img_cap,
+            };
+        }
+        t.params.weight * s
+    }
+
+    /// The constant part of the energy: rejected matches and image residuals.
+    fn constant_cost(&self, active: &[bool], active_img: &[bool]) -> f64 {
+        let rejected = active.iter().filter(|a| !**a).count() as f64;
+        let img = match &self.image {
+            Some(t) => t.params.weight * self.img_cap * active_img.iter().filter(|a| !**a).count() as f64,
+            None => 0.0,
+        };
+        (self.cap * rejected + img) / active.len() as f64
     }
 
     /// Whether the match of fit vertex `row` is accepted.
@@ -261,8 +416,9 @@ impl Ctx<'_> {
         e
     }
 
-    /// Energy of `lin` with the acceptance decisions `active`.
-    fn energy(&self, lin: &Lin, active: &[bool], params: &[f64], pose: &Similarity) -> f64 {
+    /// Energy of `lin` with the acceptance decisions `active` (matches) and
+    /// `active_img` (image residuals).
+    fn energy(&self, lin: &Lin, active: &[bool], active_img: &[bool], params: &[f64]) -> f64 {
         let mut s = 0.0;
         for (row, &a) in active.iter().enumerate() {
             let c = if a {
@@ -280,15 +436,41 @@ impl Ctx<'_> {
             };
             s += c;
         }
-        let _ = pose;
-        s / active.len() as f64 + self.prior_energy(params)
+        (s + self.image_cost(lin, active_img)) / active.len() as f64 + self.prior_energy(params)
+    }
+
+    /// The part of the energy not made of rejected matches' and image
+    /// residuals' constant cost.
+    fn energy_variable(&self, active: &[bool], active_img: &[bool], energy: f64) -> f64 {
+        (energy - self.constant_cost(active, active_img)).max(1e-300)
     }
 }
 
-/// The part of the energy not made of rejected matches' constant cost.
-fn energy_variable(active: &[bool], energy: f64, cap: f64, inv_n: f64) -> f64 {
-    let rejected = active.iter().filter(|a| !**a).count() as f64;
-    (energy - cap * rejected * inv_n).max(1e-300)
+/// Adds one residual's Gauss-Newton row to the lower triangle of `h` and to `g`: the
+/// row is `a = dir^T J` (`jr` the vertex's 3 x NUM_VARS Jacobian, row-major), the
+/// residual `r`, its IRLS weight `w`. `a` is scratch space.
+fn add_row(
+    h: &mut DMatrix<f64>,
+    g: &mut DVector<f64>,
+    a: &mut [f64; NUM_VARS],
+    jr: &[f64],
+    dir: [f64; 3],
+    w: f64,
+    r: f64,
+) {
+    for (j, aj) in a.iter_mut().enumerate() {
+        *aj = dir[0] * jr[j] + dir[1] * jr[NUM_VARS + j] + dir[2] * jr[2 * NUM_VARS + j];
+    }
+    for j in 0..NUM_VARS {
+        if a[j] == 0.0 {
+            continue;
+        }
+        let wa = w * a[j];
+        g[j] += wa * r;
+        for l in 0..=j {
+            h[(j, l)] += wa * a[l];
+        }
+    }
 }
 
 fn check_scan_params(params: &[f64], what: &'static str) -> Result<(), TrackError> {
@@ -313,7 +495,37 @@ pub fn fit_frame(
     unknowns: Unknowns,
     cfg: &FitConfig,
 ) -> Result<FitResult, TrackError> {
+    fit_frame_with_image(rig, scan, None, init_params, init_pose, prior_params, unknowns, cfg)
+}
+
+/// [`fit_frame`] with the image term `image` added to the energy (none, or a
+/// weight of 0: the same fit).
+#[allow(clippy::too_many_arguments)]
+pub fn fit_frame_with_image(
+    rig: &CoarseRig,
+    scan: &ScanDistance,
+    image: Option<&ImageTerm<'_>>,
+    init_params: &[f64],
+    init_pose: &Similarity,
+    prior_params: &[f64],
+    unknowns: Unknowns,
+    cfg: &FitConfig,
+) -> Result<FitResult, TrackError> {
     cfg.validate()?;
+    let image = match image {
+        Some(t) => {
+            t.params.validate()?;
+            if t.refs.len() != rig.num_vertices() {
+                return Err(TrackError::SizeMismatch {
+                    what: "image reference intensities",
+                    expected: rig.num_vertices(),
+                    got: t.refs.len(),
+                });
+            }
+            (t.params.weight > 0.0).then_some(*t)
+        }
+        None => None,
+    };
     check_scan_params(init_params, "initial parameter")?;
     check_scan_params(prior_params, "prior parameter")?;
     validate_pose(init_pose)?;
@@ -330,6 +542,8 @@ pub fn fit_frame(
         cos_normal: cfg.max_normal_angle_deg.to_radians().cos(),
         cos_view: cfg.max_view_angle_deg.to_radians().cos(),
         cap: cfg.loss.rho(cfg.max_distance),
+        image,
+        img_cap: image.map_or(0.0, |t| RobustLoss::Huber { k: t.params.huber }.rho(t.params.max_residual)),
     };
     let nf = idx.len();
     let inv_n = 1.0 / nf as f64;
@@ -341,7 +555,8 @@ pub fn fit_frame(
 
     let mut lin = ctx.eval(&params, &pose)?;
     let mut active: Vec<bool> = (0..nf).map(|r| ctx.accept(r, &lin, &pose)).collect();
-    let mut energy = ctx.energy(&lin, &active, &params, &pose);
+    let mut active_img = ctx.accept_image(&lin);
+    let mut energy = ctx.energy(&lin, &active, &active_img, &params);
     let mut mu = cfg.initial_damping;
     let mut iterations = 0;
     let mut converged = false;
@@ -359,18 +574,25 @@ pub fn fit_frame(
             let m = &lin.matches[row];
             let w = cfg.loss.irls_weight(m.signed) * inv_n;
             let jr = &jac[3 * row * NUM_VARS..3 * (row + 1) * NUM_VARS];
-            for (j, aj) in a.iter_mut().enumerate() {
-                *aj = m.normal.x * jr[j] + m.normal.y * jr[NUM_VARS + j] + m.normal.z * jr[2 * NUM_VARS + j];
-            }
-            for j in 0..NUM_VARS {
-                if a[j] == 0.0 {
+            add_row(&mut h, &mut g, &mut a, jr, [m.normal.x, m.normal.y, m.normal.z], w, m.signed);
+        }
+        if let Some(t) = &ctx.image {
+            let loss = RobustLoss::Huber { k: t.params.huber };
+            for row in 0..nf {
+                let Some(ImageSample { r, grad: gp, .. }) = lin.img[row] else { continue };
+                if !active_img[row] {
                     continue;
                 }
-                let wa = w * a[j];
-                g[j] += wa * m.signed;
-                for l in 0..=j {
-                    h[(j, l)] += wa * a[l];
-                }
+                let Some(jp) = photometric::projection_jacobian(t.camera, lin.pos[row]) else { continue };
+                // Intensity (over sigma) per mm of the vertex's motion.
+                let gx = [
+                    gp[0] * jp[0][0] + gp[1] * jp[1][0],
+                    gp[0] * jp[0][1] + gp[1] * jp[1][1],
+                    gp[0] * jp[0][2] + gp[1] * jp[1][2],
+                ];
+                let w = t.params.weight * loss.irls_weight(r) * inv_n;
+                let jr = &jac[3 * row * NUM_VARS..3 * (row + 1) * NUM_VARS];
+                add_row(&mut h, &mut g, &mut a, jr, gx, w, r);
             }
         }
         for j in 0..NUM_VARS {
@@ -466,17 +688,18 @@ pub fn fit_frame(
                 }
             }
             let predicted = -(2.0 * gd + dhd);
-            let variable = energy_variable(&active, energy, ctx.cap, inv_n);
+            let variable = ctx.energy_variable(&active, &active_img, energy);
             let tiny = predicted <= cfg.rel_energy_tol * variable;
             let tlin = ctx.eval(&tp, &tpose)?;
-            let te = ctx.energy(&tlin, &active, &tp, &tpose);
+            let te = ctx.energy(&tlin, &active, &active_img, &tp);
             if te.is_finite() && te < energy {
                 let old = energy;
                 params = tp;
                 pose = tpose;
                 lin = tlin;
                 active = (0..nf).map(|r| ctx.accept(r, &lin, &pose)).collect();
-                energy = ctx.energy(&lin, &active, &params, &pose);
+                active_img = ctx.accept_image(&lin);
+                energy = ctx.energy(&lin, &active, &active_img, &params);
                 mu = (mu / 3.0).max(1e-12);
                 iterations += 1;
                 accepted = true;
@@ -500,7 +723,7 @@ pub fn fit_frame(
             // energy is flat to within the resolution of the distance
             // function (nearest-plane switching makes it piecewise).
             converged = last_step_mm < cfg.step_tol
-                || best_increase <= cfg.rel_energy_tol * energy_variable(&active, energy, ctx.cap, inv_n);
+                || best_increase <= cfg.rel_energy_tol * ctx.energy_variable(&active, &active_img, energy);
             break;
         }
         if converged {

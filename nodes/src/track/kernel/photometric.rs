@@ -352,7 +352,7 @@ impl PhotometricParams {
 
 /// The intensity and gradient (per pixel) where vertex `x` with unit normal `n` falls in
 /// `frame`, if it is visible by the module's tests.
-fn observe(
+pub(crate) fn observe(
     cam: &Camera,
     frame: &TextureFrame,
     x: [f64; 3],
@@ -542,7 +542,7 @@ pub fn refine(
 
 /// d(u, v)/d(x, y, z) of the camera projection at `x` (central differences of
 /// 1e-3 mm; the projection is smooth and the step far above rounding).
-fn projection_jacobian(cam: &Camera, x: [f64; 3]) -> Option<[[f64; 3]; 2]> {
+pub(crate) fn projection_jacobian(cam: &Camera, x: [f64; 3]) -> Option<[[f64; 3]; 2]> {
     let h = 1e-3;
     let mut j = [[0.0; 3]; 2];
     for a in 0..3 {

@@ -11,7 +11,7 @@
 
 use crate::register::kernel::distance::ScanDistance;
 use crate::register::kernel::rigid::Similarity;
-use crate::track::kernel::fit::{fit_frame, FitConfig, FitResult, Unknowns};
+use crate::track::kernel::fit::{fit_frame_with_image, FitConfig, FitResult, ImageTerm, Unknowns};
 use crate::track::kernel::rig::{validate_pose, CoarseRig, NUM_PARAMS};
 use crate::track::kernel::TrackError;
 
@@ -216,15 +216,30 @@ impl<'a> Tracker<'a> {
         None
     }
 
-    fn full(&self, params: &[f64], pose: &Similarity, scan: &ScanDistance) -> Result<FitResult, TrackError> {
-        fit_frame(self.rig, scan, params, pose, &self.params, Unknowns::All, &self.cfg.fit)
+    fn full(
+        &self,
+        params: &[f64],
+        pose: &Similarity,
+        scan: &ScanDistance,
+        image: Option<&ImageTerm<'_>>,
+    ) -> Result<FitResult, TrackError> {
+        fit_frame_with_image(self.rig, scan, image, params, pose, &self.params, Unknowns::All, &self.cfg.fit)
     }
 
-    fn reacquire(&self, scan: &ScanDistance) -> Result<(FitResult, usize), TrackError> {
+    fn reacquire(&self, scan: &ScanDistance, image: Option<&ImageTerm<'_>>) -> Result<(FitResult, usize), TrackError> {
         let mut pcfg = self.cfg.fit.clone();
         pcfg.max_iterations = self.cfg.reacquire_pose_iterations;
-        let a = fit_frame(self.rig, scan, &self.params, &self.pose, &self.params, Unknowns::PoseOnly, &pcfg)?;
-        let b = self.full(&self.params, &a.pose, scan)?;
+        let a = fit_frame_with_image(
+            self.rig,
+            scan,
+            image,
+            &self.params,
+            &self.pose,
+            &self.params,
+            Unknowns::PoseOnly,
+            &pcfg,
+        )?;
+        let b = self.full(&self.params, &a.pose, scan, image)?;
         let it = a.iterations + b.iterations;
         Ok((b, it))
     }
@@ -253,12 +268,18 @@ impl<'a> Tracker<'a> {
     /// Tracks one frame (the scan's distance function is built by the
     /// caller).
     pub fn track_frame(&mut self, scan: &ScanDistance) -> FrameResult {
+        self.track_frame_with_image(scan, None)
+    }
+
+    /// [`track_frame`](Self::track_frame) with the image term of the frame's
+    /// texture in every fit of the frame.
+    pub fn track_frame_with_image(&mut self, scan: &ScanDistance, image: Option<&ImageTerm<'_>>) -> FrameResult {
         let mut iterations = 0;
         let mut reacquired = false;
         let mut last: Option<Result<FitResult, TrackError>> = None;
         let mut verdict: Option<LostReason> = Some(LostReason::FitFailed("not fitted".into()));
         if !self.need_reacquire {
-            let r = self.full(&self.params, &self.pose, scan);
+            let r = self.full(&self.params, &self.pose, scan, image);
             if let Ok(f) = &r {
                 iterations += f.iterations;
                 verdict = self.judge(f);
@@ -267,7 +288,7 @@ impl<'a> Tracker<'a> {
         }
         if verdict.is_some() {
             reacquired = true;
-            let r = self.reacquire(scan);
+            let r = self.reacquire(scan, image);
             let r = match r {
                 Ok((f, it)) => {
                     iterations += it;

@@ -461,3 +461,148 @@ fn scan_out_of_reach_is_flagged_without_nan() {
     assert!(res[1].vertices.iter().flatten().all(|v| v.is_finite()));
     assert_eq!(res[1].vertices, res[0].vertices);
 }
+
+/// A camera-frame texture image of the fine level of the rig at `params` and `pose`:
+/// the surface is sampled densely, every sample painted with `skin` at its material
+/// point (the same barycentric point on the neutral model), projected, and kept
+/// where it is nearest the camera (a z-buffer of splats).
+fn render_texture(
+    cam: &crate::rig::Camera,
+    params: &[f64],
+    p: &Similarity,
+    skin: &dyn Fn([f64; 3]) -> f64,
+) -> Vec<crate::track::kernel::photometric::TexturedPixel> {
+    let m = model();
+    let posed = m.fine_vertices(&rig().deform(params, p).unwrap());
+    let rest = m.fine_vertices(&rig().deform_model(&[0.0; NUM_PARAMS]).unwrap());
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let mut best: Vec<Option<(f64, f64)>> = vec![None; w * h];
+    let mut rng = Rng(7);
+    let v = |x: &[[f64; 3]], i: u32| Vector3::new(x[i as usize][0], x[i as usize][1], x[i as usize][2]);
+    for t in &m.fine_triangles {
+        let (a, b, c) = (v(&posed, t[0]), v(&posed, t[1]), v(&posed, t[2]));
+        let (ra, rb, rc) = (v(&rest, t[0]), v(&rest, t[1]), v(&rest, t[2]));
+        let n = (b - a).cross(&(c - a));
+        if n.dot(&((a + b + c) / 3.0)) >= 0.0 {
+            continue;
+        }
+        // About 12 samples per pixel's footprint (0.43 mm at 600 mm).
+        let k = (0.5 * n.norm() * 60.0).ceil() as usize;
+        for _ in 0..k {
+            let (mut s, mut r) = (rng.uniform(), rng.uniform());
+            if s + r > 1.0 {
+                s = 1.0 - s;
+                r = 1.0 - r;
+            }
+            let x = a + (b - a) * s + (c - a) * r;
+            let mx = ra + (rb - ra) * s + (rc - ra) * r;
+            let Some(uv) = cam.project([x.x, x.y, x.z]) else { continue };
+            let (pu, pv) = (uv[0].round(), uv[1].round());
+            if pu < 0.0 || pv < 0.0 || pu as usize >= w || pv as usize >= h {
+                continue;
+            }
+            let i = pv as usize * w + pu as usize;
+            if best[i].is_none_or(|(z, _)| x.z < z) {
+                best[i] = Some((x.z, skin([mx.x, mx.y, mx.z])));
+            }
+        }
+    }
+    best.iter()
+        .enumerate()
+        .filter_map(|(i, b)| {
+            b.map(|(z, val)| crate::track::kernel::photometric::TexturedPixel {
+                u: (i % w) as u32,
+                v: (i / w) as u32,
+                z,
+                intensity: val,
+            })
+        })
+        .collect()
+}
+
+/// The image term sees what the distance data cannot: a brow raise runs mostly along
+/// the forehead, so the point-to-plane fit alone leaves much of it (the measured
+/// vertex errors are in the assertions' comments), while the same fit with the
+/// first frame's texture kept at every vertex recovers it.
+#[test]
+fn image_term_recovers_motion_along_the_skin() {
+    use crate::track::kernel::fit::{fit_frame_with_image, ImageParams, ImageTerm};
+    use crate::track::kernel::photometric::{reference, PhotometricParams, TextureFrame};
+    let r = rig();
+    let cam = crate::rig::Camera {
+        width: 512,
+        height: 512,
+        fx: 1400.0,
+        fy: 1400.0,
+        cx: 255.5,
+        cy: 255.5,
+        distortion: [0.0; 5],
+    };
+    // A skin with structure in every direction, 6-10 mm wavelengths.
+    let skin = |m: [f64; 3]| {
+        let t = std::f64::consts::TAU;
+        0.5 + 0.15 * (t * m[0] / 9.0).sin() * (t * m[1] / 7.0).cos() + 0.1 * (t * (m[0] + m[1]) / 10.0).sin()
+    };
+    let p = pose(0.0, 0.0, 0.0, [0.0, 0.0, 0.0]);
+    let zero = vec![0.0; NUM_PARAMS];
+    let truth = set(&[
+        ("brow_inner_raise_L", 4.0),
+        ("brow_inner_raise_R", 4.0),
+        ("brow_outer_raise_L", 4.0),
+        ("brow_outer_raise_R", 4.0),
+    ]);
+    let frame0 = TextureFrame::from_pixels(512, 512, &render_texture(&cam, &zero, &p, &skin), 1.5, 0.0).unwrap();
+    let frame1 = TextureFrame::from_pixels(512, 512, &render_texture(&cam, &truth, &p, &skin), 1.5, 0.0).unwrap();
+    let base = r.deform(&zero, &p).unwrap();
+    let normals: Vec<[f64; 3]> = r
+        .base_normals()
+        .iter()
+        .map(|n| {
+            let m = p.rotation * n;
+            [m.x, m.y, m.z]
+        })
+        .collect();
+    let refs = reference(&cam, &frame0, &base, &normals, &PhotometricParams::default());
+    let seen = refs.iter().filter(|x| x.is_some()).count();
+    assert!(seen > r.num_vertices() / 2, "{seen} of {} vertices have a reference", r.num_vertices());
+    let scan = scan_of(&truth, &p, &ScanOptions { density: 2.0, ..Default::default() });
+    let cfg = FitConfig::default();
+    let ip = ImageParams::default();
+    let term = ImageTerm { camera: &cam, frame: &frame1, refs: &refs, params: &ip };
+    let geo = fit_frame_with_image(r, &scan, None, &zero, &p, &zero, Unknowns::All, &cfg).unwrap();
+    let img = fit_frame_with_image(r, &scan, Some(&term), &zero, &p, &zero, Unknowns::All, &cfg).unwrap();
+    let tv = r.deform(&truth, &p).unwrap();
+    // The brows: vertices the truth moved more than 1 mm.
+    let moved: Vec<u32> = (0..r.num_vertices() as u32)
+        .filter(|&i| {
+            let (a, b) = (tv[i as usize], base[i as usize]);
+            ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt() > 1.0
+        })
+        .collect();
+    assert!(moved.len() > 20, "{} vertices moved", moved.len());
+    let (g_mean, g_max) = vertex_error(&geo.vertices, &tv, &moved);
+    let (i_mean, i_max) = vertex_error(&img.vertices, &tv, &moved);
+    eprintln!("brows: geometry alone mean {g_mean:.3} max {g_max:.3} mm, with the image term {i_mean:.3} / {i_max:.3}");
+    assert!(img.converged && img.rms < 0.08, "converged {} rms {}", img.converged, img.rms);
+    // Measured: geometry alone 0.068 mean / 0.151 max mm, with the image term 0.026 / 0.064.
+    assert!(i_mean < 0.5 * g_mean && i_max < g_max, "image term {i_mean} / {i_max} against {g_mean} / {g_max}");
+    // Without texture, the weight 0 gives the plain fit exactly.
+    let off = ImageParams { weight: 0.0, ..ImageParams::default() };
+    let none = ImageTerm { params: &off, ..term };
+    let z = fit_frame_with_image(r, &scan, Some(&none), &zero, &p, &zero, Unknowns::All, &cfg).unwrap();
+    assert_eq!(z.params, geo.params);
+    // Bad input: references for another mesh, and parameters out of range.
+    let short = &refs[..10];
+    let bad = ImageTerm { refs: short, ..term };
+    let e = fit_frame_with_image(r, &scan, Some(&bad), &zero, &p, &zero, Unknowns::All, &cfg).unwrap_err();
+    assert!(matches!(e, TrackError::SizeMismatch { .. }), "{e}");
+    for bp in [
+        ImageParams { sigma: 0.0, ..ImageParams::default() },
+        ImageParams { weight: f64::NAN, ..ImageParams::default() },
+        ImageParams { min_cos: 1.0, ..ImageParams::default() },
+    ] {
+        let t = ImageTerm { params: &bp, ..term };
+        let e = fit_frame_with_image(r, &scan, Some(&t), &zero, &p, &zero, Unknowns::All, &cfg).unwrap_err();
+        assert!(matches!(e, TrackError::BadParameter(_)), "{e}");
+    }
+}
