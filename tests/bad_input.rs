@@ -477,7 +477,9 @@ fn a_texture_term_on_points_without_colour() {
         io::table(c)
     };
     let scans = |b: &arrow_array::RecordBatch| faceflow_nodes::register::op::read_scans(b, "points").unwrap();
-    let e = read_texture_pixels(&cols(false), "points", &scans(&cols(false))).unwrap_err().message;
+    let e = read_texture_pixels(&cols(false), "points", &scans(&cols(false)), "the texture term", "texture = false")
+        .unwrap_err()
+        .message;
     assert!(
         e.contains("input `capture` is connected for the texture term, but input `points` has no r, g, b columns"),
         "{e}"
@@ -491,7 +493,8 @@ fn a_texture_term_on_points_without_colour() {
             && e.contains("image_weight = 0"),
         "{e}"
     );
-    let px = read_texture_pixels(&cols(true), "points", &scans(&cols(true))).unwrap();
+    let px =
+        read_texture_pixels(&cols(true), "points", &scans(&cols(true)), "the texture term", "texture = false").unwrap();
     let f0 = &px[&("s1".to_string(), 0)];
     assert_eq!(f0.len(), 2);
     assert_eq!((f0[0].u, f0[0].v, f0[0].intensity), (10, 20, 1.0));

@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Partition, PortDecl, RunCtx};
 
 use super::kernel::fit::{ImageParams, ImageTerm};
-use super::kernel::photometric::{PhotometricParams, TextureFrame};
+use super::kernel::photometric::TextureFrame;
 use super::kernel::rig::{CoarseRig, RigModel, PARAMS};
 use super::kernel::sequence::{FrameResult, FrameStatus, TrackConfig, Tracker};
 use crate::face::kernel::REGION_NAMES;
@@ -53,20 +53,14 @@ pub fn read_region_weights(batch: &arrow_array::RecordBatch, port: &str, level: 
     Ok(out)
 }
 
-/// Every frame's decoded pixels with their intensity, for the image term: an error
-/// naming the port and the way out when the points carry no colour.
+/// Every frame's decoded pixels with their intensity, for the image term (an error
+/// naming the port, and `image_weight` as the way out, when the points carry no colour).
 pub fn read_image_pixels(
     batch: &arrow_array::RecordBatch,
     port: &str,
     scans: &BTreeMap<String, Vec<crate::register::op::ScanFrame>>,
 ) -> Result<BTreeMap<(String, u32), Vec<super::kernel::photometric::TexturedPixel>>, OpError> {
-    if batch.column_by_name("r").is_none() {
-        return Err(OpError::new(format!(
-            "input `capture` is connected for track.coarse's image term, but input `{port}` has no r, g, b columns \
-             (decode with `textures` connected, or set image_weight = 0)"
-        )));
-    }
-    super::fine::read_texture_pixels(batch, port, scans)
+    super::fine::read_texture_pixels(batch, port, scans, "track.coarse's image term", "image_weight = 0")
 }
 
 impl Op for TrackCoarse {
@@ -235,11 +229,7 @@ impl Op for TrackCoarse {
         };
         let texture_frame = |s: &str, frame: u32| -> Result<TextureFrame, String> {
             let (cam, pixels) = texture.as_ref().expect("texture frames are built only with the texture");
-            let px = pixels
-                .get(&(s.to_string(), frame))
-                .ok_or_else(|| format!("input `points` has no r, g, b for subject {s} frame {frame}"))?;
-            TextureFrame::from_pixels(cam.width as usize, cam.height as usize, px, blur, outlier)
-                .map_err(|e| format!("input `points`, subject {s} frame {frame}: {e}"))
+            super::fine::texture_frame(cam, pixels, s, frame, blur, outlier)
         };
         let region_names: Vec<String> = REGION_NAMES.iter().map(|s| s.to_string()).collect();
         let mut rows: Vec<(String, u32, Option<u32>, FrameResult)> = Vec::new();
@@ -278,11 +268,7 @@ impl Op for TrackCoarse {
             let refs: Option<Vec<Option<f64>>> = match (&texture, frames.first()) {
                 (Some((cam, _)), Some(f0)) => {
                     let tf = texture_frame(s, f0.frame).map_err(OpError::new)?;
-                    let vis = PhotometricParams {
-                        depth_tolerance: image_params.depth_tolerance,
-                        min_cos: image_params.min_cos,
-                        ..PhotometricParams::default()
-                    };
+                    let vis = image_params.visibility();
                     let normals: Vec<[f64; 3]> = rig
                         .base_normals()
                         .iter()

@@ -247,7 +247,13 @@ impl Op for TrackFine {
         let texture = match inputs.opt("capture") {
             Some(cap) if refine && ctx.params.bool("texture")? => {
                 let rig = crate::capture::op::rig_of(cap, "capture")?;
-                let pixels = read_texture_pixels(inputs.get("points")?, "points", &scans)?;
+                let pixels = read_texture_pixels(
+                    inputs.get("points")?,
+                    "points",
+                    &scans,
+                    "the texture term",
+                    "texture = false",
+                )?;
                 Some(Texture {
                     camera: rig.camera,
                     pixels,
@@ -539,12 +545,7 @@ struct Texture {
 
 impl Texture {
     fn frame(&self, subject: &str, frame: u32) -> Result<TextureFrame, String> {
-        let px = self
-            .pixels
-            .get(&(subject.to_string(), frame))
-            .ok_or_else(|| format!("input `points` has no r, g, b for subject {subject} frame {frame}"))?;
-        TextureFrame::from_pixels(self.camera.width as usize, self.camera.height as usize, px, self.blur, self.outlier)
-            .map_err(|e| format!("input `points`, subject {subject} frame {frame}: {e}"))
+        texture_frame(&self.camera, &self.pixels, subject, frame, self.blur, self.outlier)
     }
 
     fn normals(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> Result<Vec<[f64; 3]>, String> {
@@ -585,19 +586,40 @@ impl Texture {
     }
 }
 
+/// One frame's texture from its decoded pixels (`pixels`, by subject and frame),
+/// smoothed by `blur` pixels with impulses beyond `outlier` dropped; track.fine's
+/// texture term and track.coarse's image term build theirs the same way.
+pub(crate) fn texture_frame(
+    camera: &Camera,
+    pixels: &BTreeMap<(String, u32), Vec<TexturedPixel>>,
+    subject: &str,
+    frame: u32,
+    blur: f64,
+    outlier: f64,
+) -> Result<TextureFrame, String> {
+    let px = pixels
+        .get(&(subject.to_string(), frame))
+        .ok_or_else(|| format!("input `points` has no r, g, b for subject {subject} frame {frame}"))?;
+    TextureFrame::from_pixels(camera.width as usize, camera.height as usize, px, blur, outlier)
+        .map_err(|e| format!("input `points`, subject {subject} frame {frame}: {e}"))
+}
+
 /// Every frame's decoded pixels with their intensity, the mean of r, g, b over 255 (an
-/// error naming the port when the points carry no colour). The pixels and depths are
+/// error naming the port, the `term` that needs the colour and the `off` switch when the
+/// points carry none). The pixels and depths are
 /// those `read_scans` already parsed from the same table (`scans`); only the colour
 /// columns are read here, row by row in the same order.
 pub fn read_texture_pixels(
     batch: &arrow_array::RecordBatch,
     port: &str,
     scans: &BTreeMap<String, Vec<ScanFrame>>,
+    term: &str,
+    off: &str,
 ) -> Result<BTreeMap<(String, u32), Vec<TexturedPixel>>, OpError> {
     if batch.column_by_name("r").is_none() {
         return Err(OpError::new(format!(
-            "input `capture` is connected for the texture term, but input `{port}` has no r, g, b columns \
-             (decode with `textures` connected, or set texture = false)"
+            "input `capture` is connected for {term}, but input `{port}` has no r, g, b columns \
+             (decode with `textures` connected, or set {off})"
         )));
     }
     let subj = io::str_array(batch, port, "subject")?;

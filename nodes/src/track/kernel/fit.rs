@@ -42,7 +42,7 @@
 use crate::register::kernel::distance::{RobustLoss, ScanDistance, ScanMatch};
 use crate::register::kernel::rigid::Similarity;
 use crate::rig::Camera;
-use crate::track::kernel::photometric::{self, TextureFrame};
+use crate::track::kernel::photometric::{self, PhotometricParams, TextureFrame};
 use crate::track::kernel::rig::{
     apply_pose_increment, validate_pose, CoarseRig, NUM_PARAMS, NUM_POSE, NUM_VARS, PARAMS,
 };
@@ -78,6 +78,16 @@ impl Default for ImageParams {
 }
 
 impl ImageParams {
+    /// The visibility tests as the texture term's parameters (the reference intensities
+    /// are taken with the same tests).
+    pub fn visibility(&self) -> PhotometricParams {
+        PhotometricParams {
+            depth_tolerance: self.depth_tolerance,
+            min_cos: self.min_cos,
+            ..PhotometricParams::default()
+        }
+    }
+
     /// Checks every field.
     pub fn validate(&self) -> Result<(), TrackError> {
         let pos = |x: f64| x.is_finite() && x > 0.0;
@@ -314,6 +324,8 @@ struct Ctx<'a> {
     cos_view: f64,
     cap: f64,
     image: Option<ImageTerm<'a>>,
+    /// The image term's visibility tests (depth tolerance, grazing angle).
+    visibility: PhotometricParams,
     /// Cost of one image residual at `max_residual` (the trimmed loss's cap).
     img_cap: f64,
 }
@@ -326,19 +338,19 @@ impl Ctx<'_> {
             None => Vec::new(),
             Some(t) => {
                 let inv_s = 1.0 / t.params.sigma;
-                let (tol, min_cos) = (t.params.depth_tolerance, t.params.min_cos);
                 self.idx
                     .par_iter()
                     .zip(&e.vertices)
                     .map(|(&v, x)| {
                         let c = t.refs[v as usize]?;
-                        let uv = t.camera.project(*x)?;
-                        let (val, g, depth) = t.frame.sample(uv)?;
                         let n = pose.rotation * self.rig.base_normals()[v as usize];
-                        let xv = Vector3::new(x[0], x[1], x[2]);
-                        let cos = n.dot(&xv) / xv.norm();
-                        let visible = cos.abs() >= min_cos && depth.is_finite() && (depth - x[2]).abs() <= tol;
-                        Some(ImageSample { r: (val - c) * inv_s, grad: [g[0] * inv_s, g[1] * inv_s], visible })
+                        let l = photometric::look(t.camera, t.frame, *x, [n.x, n.y, n.z], &self.visibility)?;
+                        let g = l.grad;
+                        Some(ImageSample {
+                            r: (l.val - c) * inv_s,
+                            grad: [g[0] * inv_s, g[1] * inv_s],
+                            visible: l.visible,
+                        })
                     })
                     .collect()
             }
@@ -543,6 +555,7 @@ pub fn fit_frame_with_image(
         cos_view: cfg.max_view_angle_deg.to_radians().cos(),
         cap: cfg.loss.rho(cfg.max_distance),
         image,
+        visibility: image.map_or_else(PhotometricParams::default, |t| t.params.visibility()),
         img_cap: image.map_or(0.0, |t| RobustLoss::Huber { k: t.params.huber }.rho(t.params.max_residual)),
     };
     let nf = idx.len();

@@ -350,26 +350,45 @@ impl PhotometricParams {
     }
 }
 
+/// What a vertex sees in a texture frame: the intensity and gradient (per pixel) where it
+/// falls, and whether it passes the module's visibility tests there.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Look {
+    pub val: f64,
+    pub grad: [f64; 2],
+    /// Not grazing (`min_cos`), and the decoded depth at its pixel within
+    /// `depth_tolerance` of its own (not occluded).
+    pub visible: bool,
+}
+
+/// [`Look`] of vertex `x` with unit normal `n` in `frame`; `None` where it projects
+/// outside the usable pixels.
+pub(crate) fn look(
+    cam: &Camera,
+    frame: &TextureFrame,
+    x: [f64; 3],
+    n: [f64; 3],
+    p: &PhotometricParams,
+) -> Option<Look> {
+    let uv = cam.project(x)?;
+    let len = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
+    let cos = (n[0] * x[0] + n[1] * x[1] + n[2] * x[2]) / len;
+    let (val, grad, depth) = frame.sample(uv)?;
+    let grazing = cos.abs() < p.min_cos;
+    let occluded = !depth.is_finite() || (depth - x[2]).abs() > p.depth_tolerance;
+    Some(Look { val, grad, visible: !grazing && !occluded })
+}
+
 /// The intensity and gradient (per pixel) where vertex `x` with unit normal `n` falls in
 /// `frame`, if it is visible by the module's tests.
-pub(crate) fn observe(
+fn observe(
     cam: &Camera,
     frame: &TextureFrame,
     x: [f64; 3],
     n: [f64; 3],
     p: &PhotometricParams,
 ) -> Option<(f64, [f64; 2])> {
-    let uv = cam.project(x)?;
-    let len = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
-    let cos = (n[0] * x[0] + n[1] * x[1] + n[2] * x[2]) / len;
-    if cos.abs() < p.min_cos {
-        return None;
-    }
-    let (val, g, depth) = frame.sample(uv)?;
-    if !depth.is_finite() || (depth - x[2]).abs() > p.depth_tolerance {
-        return None;
-    }
-    Some((val, g))
+    look(cam, frame, x, n, p).filter(|l| l.visible).map(|l| (l.val, l.grad))
 }
 
 /// The reference intensity of every vertex of `base` in its first frame, `None`
