@@ -6,7 +6,7 @@ use std::sync::Arc;
 use arrow_array::{ArrayRef, RecordBatch};
 use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Params, Partition, PortDecl, RunCtx};
 
-use super::kernel::distance::{DistanceMethod, RobustLoss, ScanDistanceParams};
+use super::kernel::distance::{DistanceMethod, LineOfSight, RobustLoss, ScanDistanceParams};
 use super::kernel::fit::{fit_initial, FitParams, InitialFitParams, LatticeStart};
 use super::kernel::landmarks::{lift_landmarks, LiftParams, PixelPoint};
 use super::kernel::rigid::Similarity;
@@ -93,6 +93,12 @@ pub fn ffd_param_decls(levels: i64, max_iterations: i64) -> Vec<ParamDecl> {
             "kdtree",
             "index behind the scan distance function's nearest-point queries: `kdtree`, or `grid` (a narrow-band voxel grid of candidate lists in front of the tree, 1 mm cells, 2 mm band); both give the same answers bit for bit, the k-d tree alone is faster for one fit (ARCHITECTURE.md has the figures)",
         ),
+        ParamDecl::new(
+            "line_of_sight_mm",
+            ParamTy::Float { min: Some(0.0), max: Some(50.0) },
+            0.0,
+            "line-of-sight fallback: a sample whose nearest scan point is unusable (at the rim of the scan or of a hole) is matched along its camera ray to the decoded point of its pixel (the nearest to the camera, not itself on a rim, its normal within 45 degrees of the model's), when the sample is at most this far in front of it and at most 3 mm behind it (the inner clones sit 1.5 mm behind the surface): the space between the camera and a decoded point is empty. It is meant for a model that bridges a crease whose steep walls the decoder dropped but whose floor it decoded (the alar grooves). 0 turns it off",
+        ),
     ]
 }
 
@@ -117,7 +123,9 @@ pub fn ffd_params(p: &Params, base: FitParams) -> Result<FitParams, OpError> {
     let huber = p.f64("huber_mm")?;
     let method = DistanceMethod::from_name(p.str("distance")?)
         .ok_or_else(|| OpError::new(format!("parameter `distance` must be one of {:?}", DistanceMethod::NAMES)))?;
-    let distance = ScanDistanceParams { method, ..base.distance.clone() };
+    let los = p.f64("line_of_sight_mm")?;
+    let line_of_sight = (los > 0.0).then(|| LineOfSight { max_gap: los, ..LineOfSight::default() });
+    let distance = ScanDistanceParams { method, line_of_sight, ..base.distance.clone() };
     Ok(FitParams {
         distance,
         lattice: LatticeStart::CellSize(p.f64("cell_mm")?),

@@ -30,7 +30,11 @@
 //! `off_surface` when its foot point on the plane lies farther than
 //! `max_tangential_factor` neighbourhood radii from `p`, which happens beyond
 //! the rim of the scan and across holes; and `at_boundary` when `p` is a rim
-//! point. Registration drops both kinds of matches.
+//! point. Registration drops both kinds of matches, unless the line-of-sight
+//! fallback ([`ScanDistanceParams::line_of_sight`], the `sight` module) is
+//! on: then such a query is matched along its camera ray to the decoded point
+//! of its pixel ([`ScanDistance::query_along_ray`]), when there is one within
+//! the fallback's limits.
 //!
 //! Which index answers the nearest-point queries ([`DistanceMethod`]) does not
 //! change any answer: the grid stores, per cell of a narrow band around the
@@ -44,8 +48,10 @@ use std::fmt;
 
 pub mod grid;
 pub mod kdtree;
+mod sight;
 pub use grid::{GridParams, GridStats};
 pub use kdtree::KdTree;
+pub use sight::LineOfSight;
 
 /// Errors of the distance-function kernels.
 #[derive(Debug, Clone, PartialEq)]
@@ -97,6 +103,12 @@ pub struct ScanDistanceParams {
     /// alone (faster for one fit, see [`DistanceMethod`]). The answers are
     /// the same either way.
     pub method: DistanceMethod,
+    /// When set, [`ScanDistance::query_along_ray`] answers: the match along a
+    /// query's camera ray, to the decoded point of its pixel (see
+    /// [`LineOfSight`] and the `sight` module), which registration uses where
+    /// the nearest-point match is unusable (at the rim, across a hole).
+    /// Needs the scan in the camera frame. Default `None`.
+    pub line_of_sight: Option<LineOfSight>,
 }
 
 /// The index behind the nearest-point queries; both give identical answers.
@@ -133,6 +145,7 @@ impl Default for ScanDistanceParams {
             boundary_ratio: 0.25,
             max_tangential_factor: 1.5,
             method: DistanceMethod::KdTree,
+            line_of_sight: None,
         }
     }
 }
@@ -162,6 +175,12 @@ pub struct ScanMatch {
     pub at_boundary: bool,
     /// The query's foot point is beyond the data (across a hole or the rim).
     pub off_surface: bool,
+    /// The match is along the query's camera ray (the line-of-sight
+    /// fallback): `signed` is the depth of the decoded point on the ray less
+    /// the query's distance from the camera, `normal` the ray direction
+    /// toward the camera (the gradient of that difference), `point` the
+    /// decoded point.
+    pub line_of_sight: bool,
 }
 
 impl ScanMatch {
@@ -206,6 +225,8 @@ pub struct ScanDistance {
     max_tangential_factor: f64,
     /// The narrow-band grid, when asked for.
     grid: Option<grid::Grid>,
+    /// The rays of the kept interior points, when the line-of-sight fallback is asked for.
+    sight: Option<sight::Sight>,
 }
 
 impl std::fmt::Debug for ScanDistance {
@@ -248,6 +269,9 @@ impl ScanDistance {
         positive("max_tangential_factor", params.max_tangential_factor)?;
         if let DistanceMethod::Grid(gp) = &params.method {
             gp.validate()?;
+        }
+        if let Some(los) = &params.line_of_sight {
+            los.validate().map_err(DistanceError::BadParameter)?;
         }
         if let Some(i) = scan.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
             return Err(DistanceError::NonFinite { index: i });
@@ -378,7 +402,17 @@ impl ScanDistance {
             DistanceMethod::KdTree => None,
             DistanceMethod::Grid(gp) => Some(grid::Grid::build(&tree, gp)?),
         };
-        Ok(Self { tree, planes, by_original, max_tangential_factor: params.max_tangential_factor, grid })
+        // Rim points are left out of the rays: their depth mixes surfaces.
+        let sight = params.line_of_sight.and_then(|los| {
+            let pts = planes.iter().map(|pl| if pl.boundary { [f64::INFINITY; 3] } else { pl.p }).collect();
+            sight::Sight::build(pts, los)
+        });
+        Ok(Self { tree, planes, by_original, max_tangential_factor: params.max_tangential_factor, grid, sight })
+    }
+
+    /// Whether the line-of-sight fallback is on (and found rays to index).
+    pub fn has_line_of_sight(&self) -> bool {
+        self.sight.is_some()
     }
 
     /// Number of points kept after outlier removal.
@@ -411,7 +445,7 @@ impl ScanDistance {
         })
     }
 
-    /// Evaluates the distance function at `q`.
+    /// Evaluates the distance function at `q` (the nearest-point match).
     pub fn query(&self, q: &Vector3<f64>) -> ScanMatch {
         let qa = [q[0], q[1], q[2]];
         let (i, d2) = match self.grid.as_ref().and_then(|g| g.nearest(&self.tree, &qa)) {
@@ -432,7 +466,42 @@ impl ScanDistance {
             normal: n,
             at_boundary: pl.boundary,
             off_surface: tang.norm() > self.max_tangential_factor * pl.radius,
+            line_of_sight: false,
         }
+    }
+
+    /// The match along `q`'s camera ray, the line-of-sight fallback for a
+    /// query whose nearest-point match is unusable: `None` when the fallback
+    /// is off, or when the decoded point of `q`'s pixel is missing, beyond the
+    /// fallback's limits, or (given the query's surface `normal`, oriented
+    /// toward the camera) turned away from it by more than the limit.
+    /// `euclidean` is passed through: the distance to the nearest point, for
+    /// callers that gate on it.
+    pub fn query_along_ray(
+        &self,
+        q: &Vector3<f64>,
+        euclidean: f64,
+        normal: Option<&Vector3<f64>>,
+    ) -> Option<ScanMatch> {
+        let sight = self.sight.as_ref()?;
+        let h = sight.hit(q)?;
+        if let Some(n) = normal {
+            // Both normals toward the camera (the planes' already are).
+            let n = if n.dot(q) > 0.0 { -n } else { *n };
+            let pn = to_v(&self.planes[h.id as usize].n);
+            if n.dot(&pn) < sight.min_normal_cos() * n.norm() {
+                return None;
+            }
+        }
+        Some(ScanMatch {
+            point: self.tree.ids()[h.id as usize],
+            signed: h.gap,
+            euclidean,
+            normal: -h.dir,
+            at_boundary: false,
+            off_surface: false,
+            line_of_sight: true,
+        })
     }
 
     /// Evaluates the distance function at many points (parallel, order kept).

@@ -304,3 +304,124 @@ fn grid_bad_parameters_are_errors() {
     assert_eq!(DistanceMethod::from_name("kdtree"), Some(DistanceMethod::KdTree));
     assert_eq!(DistanceMethod::from_name("octree"), None);
 }
+
+/// A camera-frame depth map (focal length 1000 px, so 0.5 mm pixels at 500
+/// mm) of a plane at z = 500 with a square pit: its floor (half-width 2.5 mm
+/// on the plane) is `depth` mm deeper, and the pixels of its walls (between
+/// 2.5 and 4 mm) are missing, as the decoder drops a crease's steep walls.
+fn pit_scan(depth: f64) -> Vec<[f64; 3]> {
+    let f = 1000.0;
+    let mut pts = Vec::new();
+    for j in -40..=40 {
+        for i in -40..=40 {
+            let ray = Vector3::new(i as f64 / f, j as f64 / f, 1.0);
+            let on_plane = ray * 500.0;
+            let r = on_plane[0].abs().max(on_plane[1].abs());
+            if r > 2.5 && r < 4.0 {
+                continue;
+            }
+            let z = if r <= 2.5 { 500.0 + depth } else { 500.0 };
+            let p = ray * z;
+            pts.push([p[0], p[1], p[2]]);
+        }
+    }
+    pts
+}
+
+fn sight_params() -> ScanDistanceParams {
+    ScanDistanceParams { line_of_sight: Some(LineOfSight::default()), ..ScanDistanceParams::default() }
+}
+
+#[test]
+fn line_of_sight_matches_a_bridged_crease_to_its_floor() {
+    let scan = pit_scan(6.0);
+    let plain = ScanDistance::build(&scan, &ScanDistanceParams::default()).unwrap();
+    let sight = ScanDistance::build(&scan, &sight_params()).unwrap();
+    // A point on the plane over the pit: its nearest scan point is on the
+    // pit's rim (3.5 mm away in 3-D against 6 mm to the floor), so the
+    // distance function rejects it; along its ray the camera sees the floor.
+    for q in [Vector3::new(0.3, 0.2, 500.0), Vector3::new(-1.1, 0.8, 500.0), Vector3::new(0.0, -1.9, 501.0)] {
+        let m = plain.query(&q);
+        assert!(!m.usable() && !m.line_of_sight, "{m:?}");
+        assert_eq!(plain.query_along_ray(&q, m.euclidean, None), None, "the fallback is off");
+        let s = sight.query_along_ray(&q, m.euclidean, None).unwrap();
+        assert!(s.usable() && s.line_of_sight, "{s:?}");
+        assert_eq!(s.euclidean, m.euclidean);
+        let dir = q.normalize();
+        // The floor is the plane z = 506: along the ray it lies at |q| 506 / z_q.
+        let gap = q.norm() * (506.0 / q[2] - 1.0);
+        assert!((s.signed - gap).abs() < 1e-3, "gap {} vs {gap}", s.signed);
+        assert!((s.normal + dir).norm() < 1e-12);
+        let p = scan[s.point as usize];
+        assert!((p[2] - 506.0).abs() < 1e-9, "matched {p:?}, not the floor");
+    }
+    // The normal test: a query surface facing the camera agrees with the
+    // floor; one turned 60 degrees from it (a silhouette) does not.
+    let q = Vector3::new(0.3, 0.2, 500.0);
+    let facing = Vector3::new(0.1, 0.0, -1.0).normalize();
+    let turned = Vector3::new(60f64.to_radians().sin(), 0.0, -60f64.to_radians().cos());
+    assert!(sight.query_along_ray(&q, 0.0, Some(&facing)).is_some());
+    assert!(sight.query_along_ray(&q, 0.0, Some(&-facing)).is_some(), "normals are oriented toward the camera");
+    assert!(sight.query_along_ray(&q, 0.0, Some(&turned)).is_none());
+    // The nearest-point queries are the same with the fallback on, bit for bit.
+    for q in [
+        Vector3::new(10.0, 3.0, 499.0),
+        Vector3::new(-12.0, -7.5, 500.4),
+        Vector3::new(0.5, 0.5, 505.0),
+        Vector3::new(0.3, 0.2, 500.0),
+    ] {
+        assert_eq!(sight.query(&q), plain.query(&q));
+    }
+    // Over the missing walls and beyond the outer rim no decoded point is in the query's pixel.
+    for q in [Vector3::new(3.2, 0.0, 500.0), Vector3::new(30.0, 0.0, 500.0)] {
+        assert_eq!(sight.query_along_ray(&q, 0.0, None), None, "{q:?}");
+    }
+}
+
+#[test]
+fn line_of_sight_limits_and_pitch() {
+    let scan = pit_scan(6.0);
+    let pts: Vec<[f64; 3]> = scan.clone();
+    let s = sight::Sight::build(pts, LineOfSight::default()).unwrap();
+    assert!((s.pitch() - 1e-3).abs() < 1e-9, "pitch {}", s.pitch());
+    let dir = Vector3::new(0.2, -0.3, 500.0).normalize();
+    let floor = 506.0 / dir[2];
+    // In front by up to max_gap and behind by up to `behind`: matched with the signed gap.
+    for (t, gap) in [(floor - 6.0, 6.0), (floor - 0.2, 0.2), (floor + 2.9, -2.9), (floor - 9.9, 9.9)] {
+        let h = s.hit(&(dir * t)).unwrap_or_else(|| panic!("no hit at gap {gap}"));
+        // The matched floor point is up to 0.75 pixel (0.38 mm) off the ray,
+        // which changes its depth along this near-axial ray by under 1e-3 mm.
+        assert!((h.gap - gap).abs() < 1e-3, "{} vs {gap}", h.gap);
+    }
+    // Occluded (more than 3 mm behind) or too far in front: no match.
+    assert!(s.hit(&(dir * (floor + 3.1))).is_none());
+    assert!(s.hit(&(dir * (floor - 10.5))).is_none());
+    // Behind the camera plane: no match.
+    assert!(s.hit(&Vector3::new(0.0, 0.0, -5.0)).is_none());
+    // Of two points on one ray, the one nearer the camera is what it sees.
+    let two = vec![[0.0, 0.0, 500.0], [0.0, 0.0, 505.0], [1.0, 0.0, 500.0], [0.0, 1.0, 500.0], [1.0, 1.0, 500.0]];
+    let s2 = sight::Sight::build(two, LineOfSight { max_gap: 20.0, ..LineOfSight::default() }).unwrap();
+    let h = s2.hit(&Vector3::new(0.0, 0.0, 490.0)).unwrap();
+    assert_eq!(h.id, 0);
+    assert!((h.gap - 10.0).abs() < 1e-9);
+    // Non-finite points (left out by the caller) and points behind the camera are not indexed.
+    assert!(sight::Sight::build(vec![[f64::INFINITY; 3], [0.0, 0.0, -1.0], [0.0, 0.0, 500.0]], LineOfSight::default())
+        .is_none());
+}
+
+#[test]
+fn line_of_sight_bad_parameters_are_errors() {
+    let scan = pit_scan(6.0);
+    for los in [
+        LineOfSight { behind: 0.0, ..LineOfSight::default() },
+        LineOfSight { max_gap: f64::NAN, ..LineOfSight::default() },
+        LineOfSight { radius_px: 5.0, ..LineOfSight::default() },
+        LineOfSight { max_normal_angle_deg: -1.0, ..LineOfSight::default() },
+    ] {
+        let p = ScanDistanceParams { line_of_sight: Some(los), ..ScanDistanceParams::default() };
+        match ScanDistance::build(&scan, &p) {
+            Err(DistanceError::BadParameter(msg)) => assert!(msg.contains("line of sight"), "{msg}"),
+            other => panic!("{los:?}: {other:?}"),
+        }
+    }
+}

@@ -406,6 +406,8 @@ pub struct FitResult {
 #[derive(Clone, Copy)]
 struct Sample {
     pos: Vector3<f64>,
+    /// The model's unit normal at the sample's vertex (toward the camera).
+    normal: Vector3<f64>,
     value: f64,
     surface: bool,
     /// Factor on the tangential weight (`FitParams::tangential_vertex_weights`).
@@ -469,7 +471,7 @@ pub fn fit_with_scan(
         }
         let tangential = tw.get(i).copied().unwrap_or(1.0);
         for &o in &params.clone_offsets {
-            samples.push(Sample { pos: x + o * n, value: o, surface: o == 0.0, tangential });
+            samples.push(Sample { pos: x + o * n, normal: n, value: o, surface: o == 0.0, tangential });
         }
     }
     if samples.is_empty() {
@@ -1098,6 +1100,8 @@ struct Eval {
     /// there) and within `max_distance`.
     usable: bool,
     normal: Vector3<f64>,
+    /// The match is along the sample's camera ray (the line-of-sight fallback).
+    sight: bool,
     /// Deformed sample position.
     pos: Vector3<f64>,
     /// The sample's displacement by the lattice (`pos` minus its rest position).
@@ -1105,17 +1109,60 @@ struct Eval {
 }
 
 fn evaluate(sys: &LevelSystem, samples: &[Sample], d: &[f64], scan: &ScanDistance, params: &FitParams) -> Vec<Eval> {
+    evaluate_against(sys, samples, d, scan, params, None)
+}
+
+/// [`evaluate`], at an LM trial point when `kinds` holds the linearisation
+/// point's evaluation: each sample then keeps the kind of match it had there.
+/// A line-of-sight match is evaluated along the sample's new ray (the full
+/// cap, `max_distance`, when the ray no longer sees a decoded point within
+/// the limits), a nearest-point match without the fallback. Otherwise a step
+/// could lower the energy by moving samples from their ray match onto a rim
+/// point's plane, whose rejection the trial does not see.
+fn evaluate_against(
+    sys: &LevelSystem,
+    samples: &[Sample],
+    d: &[f64],
+    scan: &ScanDistance,
+    params: &FitParams,
+    kinds: Option<&[Eval]>,
+) -> Vec<Eval> {
     sys.kept
         .par_iter()
         .zip(sys.weights.par_iter())
-        .map(|(&k, w)| {
+        .enumerate()
+        .map(|(i, (&k, w))| {
             let s = &samples[k as usize];
             let u = crate::register::kernel::ffd::apply_weights(w, d);
             let y = s.pos + u;
-            let m = scan.query(&y);
+            let m = match kinds.map(|e| e[i].sight) {
+                None => {
+                    let m = scan.query(&y);
+                    if m.usable() || !scan.has_line_of_sight() {
+                        m
+                    } else {
+                        scan.query_along_ray(&y, m.euclidean, Some(&s.normal)).unwrap_or(m)
+                    }
+                }
+                Some(false) => scan.query(&y),
+                Some(true) => match scan.query_along_ray(&y, f64::NAN, Some(&s.normal)) {
+                    Some(m) => m,
+                    None => {
+                        let e = &kinds.expect("kinds")[i];
+                        return Eval {
+                            r: params.max_distance,
+                            usable: false,
+                            normal: e.normal,
+                            pos: y,
+                            u,
+                            sight: true,
+                        };
+                    }
+                },
+            };
             let r = m.signed - s.value;
             let usable = (!params.reject_rim || m.usable()) && r.abs() <= params.max_distance;
-            Eval { r, usable, normal: m.normal, pos: y, u }
+            Eval { r, usable, normal: m.normal, pos: y, u, sight: m.line_of_sight }
         })
         .collect()
 }
@@ -1724,7 +1771,7 @@ fn run_level(
                     d_new[node as usize * 3 + c] += alpha * step[3 * a + c];
                 }
             }
-            let ev_new = evaluate(&sys, samples, &d_new, scan, params);
+            let ev_new = evaluate_against(&sys, samples, &d_new, scan, params, Some(&evals));
             // Largest motion of a band sample caused by the step.
             let max_step = ev_new.iter().zip(evals.iter()).fold(0.0f64, |m, (a, b)| m.max((a.pos - b.pos).norm()));
             let (e_trial, _) = energy_of(&ev_new, &evals, &d_new);
@@ -1734,7 +1781,9 @@ fn run_level(
                 let was_free = *first_step_free;
                 *first_step_free = false;
                 *d = d_new;
-                evals = ev_new;
+                // The accepted point is the next linearisation point: with the
+                // line-of-sight fallback, samples may change the kind of match there.
+                evals = if scan.has_line_of_sight() { evaluate(&sys, samples, d, scan, params) } else { ev_new };
                 let (e, f) = energy_of(&evals, &evals, d);
                 e_cur = e;
                 e_fixed = f;

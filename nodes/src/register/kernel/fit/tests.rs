@@ -117,6 +117,7 @@ fn plane_setup() -> (Lattice, Vec<Sample>, ScanDistance, FitParams) {
         let o = [-1.0, 0.0, 1.0][(rng.uniform() * 3.0) as usize];
         samples.push(Sample {
             pos: Vector3::new(x, y, 497.0 + 0.2 * x - 0.1 * y + 2.0 * rng.uniform()),
+            normal: Vector3::new(-0.2, 0.1, -1.0).normalize(),
             value: o,
             surface: o == 0.0,
             // Per-vertex factors on the tangential weight, so that the check
@@ -506,4 +507,85 @@ fn pcg_step_matches_the_direct_step() {
     }
     let after = constraint_residual(&sys, &cons, &d_new);
     assert!(after.iter().all(|r| r.abs() < 1e-9), "{after:?}");
+}
+
+/// Model vertices, model triangles, scan points.
+type Problem2 = (Vec<[f64; 3]>, Vec<[u32; 3]>, Vec<[f64; 3]>);
+
+/// A flat sheet (1 mm grid, 40 x 40 mm at z = 500) over a camera-frame depth
+/// map (0.5 mm pixels) of the plane z = 500 with a groove along y: floor 6 mm
+/// deep for |x| < 2 mm, its walls (2 < |x| < 4 mm on the plane) not decoded.
+/// Over the groove the plane's rim (at most 4 mm away) is nearer than the floor.
+fn groove_problem() -> Problem2 {
+    let n = 41;
+    let mut verts = Vec::new();
+    for j in 0..n {
+        for i in 0..n {
+            verts.push([i as f64 - 20.0, j as f64 - 20.0, 500.0]);
+        }
+    }
+    let mut faces = Vec::new();
+    for j in 0..n - 1 {
+        for i in 0..n - 1 {
+            let a = (j * n + i) as u32;
+            // Counter-clockwise seen from the camera: normals toward it (-z).
+            faces.push([a, a + n as u32 + 1, a + 1]);
+            faces.push([a, a + n as u32, a + n as u32 + 1]);
+        }
+    }
+    let mut scan = Vec::new();
+    for j in -60..=60 {
+        for i in -60..=60 {
+            let ray = [i as f64 / 1000.0, j as f64 / 1000.0, 1.0];
+            let x = ray[0] * 500.0;
+            if x.abs() > 2.0 && x.abs() < 4.0 {
+                continue;
+            }
+            let z = if x.abs() <= 2.0 { 506.0 } else { 500.0 };
+            scan.push([ray[0] * z, ray[1] * z, z]);
+        }
+    }
+    (verts, faces, scan)
+}
+
+#[test]
+fn line_of_sight_pulls_a_bridging_sheet_into_a_decoded_groove() {
+    use crate::register::kernel::distance::LineOfSight;
+    let (verts, faces, scan) = groove_problem();
+    let base = FitParams {
+        lattice: LatticeStart::CellSize(16.0),
+        levels: 3,
+        min_cell_size: [2.0, 2.0, 25.0],
+        smoothness: 2.0,
+        // fit.initial's hold on sliding: the distance data leave a flat sheet free to slide.
+        tangential_weight: 0.003,
+        max_iterations: 10,
+        ..Default::default()
+    };
+    let with = FitParams {
+        distance: ScanDistanceParams { line_of_sight: Some(LineOfSight::default()), ..Default::default() },
+        ..base.clone()
+    };
+    let centre = |v: &[[f64; 3]]| {
+        let z: Vec<f64> = v.iter().filter(|p| p[0].abs() < 1.0 && p[1].abs() < 12.0).map(|p| p[2]).collect();
+        z.iter().sum::<f64>() / z.len() as f64
+    };
+    let flat = |v: &[[f64; 3]], from: f64| {
+        v.iter().filter(|p| p[0].abs() > from && p[1].abs() < 12.0).map(|p| (p[2] - 500.0).abs()).fold(0.0, f64::max)
+    };
+    let plain = fit(&verts, &faces, &scan, &[], &base).unwrap();
+    assert!(!ScanDistance::build(&scan, &base.distance).unwrap().has_line_of_sight());
+    let sight = fit(&verts, &faces, &scan, &[], &with).unwrap();
+    // Without the fallback every sample over the groove matches the rim of
+    // the plane's data and is rejected: the sheet bridges the groove.
+    assert!(centre(&plain.vertices) < 500.5, "plain fit's centre at z = {}", centre(&plain.vertices));
+    // With it, the camera sees the floor through the sheet, which goes down
+    // to it (the groove floor is at z = 506).
+    let c = centre(&sight.vertices);
+    assert!((c - 506.0).abs() < 0.5, "centre line at z = {c}, floor at 506");
+    // The plane's data are matched as before; the bending energy spreads the
+    // groove's pull over about one finest cell (2.5 mm) beyond its rim.
+    assert!(flat(&plain.vertices, 9.0) < 0.05, "{}", flat(&plain.vertices, 9.0));
+    assert!(flat(&sight.vertices, 12.0) < 0.05, "{}", flat(&sight.vertices, 12.0));
+    assert!(flat(&sight.vertices, 9.0) < 0.15, "{}", flat(&sight.vertices, 9.0));
 }
