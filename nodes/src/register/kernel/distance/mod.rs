@@ -404,8 +404,9 @@ impl ScanDistance {
         };
         // Rim points are left out of the rays: their depth mixes surfaces.
         let sight = params.line_of_sight.and_then(|los| {
-            let pts = planes.iter().map(|pl| if pl.boundary { [f64::INFINITY; 3] } else { pl.p }).collect();
-            sight::Sight::build(pts, los)
+            let pts: Vec<[f64; 3]> =
+                planes.iter().map(|pl| if pl.boundary { [f64::INFINITY; 3] } else { pl.p }).collect();
+            sight::Sight::build(&pts, los)
         });
         Ok(Self { tree, planes, by_original, max_tangential_factor: params.max_tangential_factor, grid, sight })
     }
@@ -484,7 +485,7 @@ impl ScanDistance {
         normal: Option<&Vector3<f64>>,
     ) -> Option<ScanMatch> {
         let sight = self.sight.as_ref()?;
-        let h = sight.hit(q)?;
+        let h = sight.hit(q, |id| self.planes[id as usize].p)?;
         if let Some(n) = normal {
             // Both normals toward the camera (the planes' already are).
             let n = if n.dot(q) > 0.0 { -n } else { *n };
@@ -502,6 +503,18 @@ impl ScanDistance {
             off_surface: false,
             line_of_sight: true,
         })
+    }
+
+    /// The nearest-point match at `q`, or, when that is unusable and the
+    /// line-of-sight fallback gives a match along `q`'s ray
+    /// ([`query_along_ray`](Self::query_along_ray), with the query's surface
+    /// `normal`), that one.
+    pub fn query_or_along_ray(&self, q: &Vector3<f64>, normal: &Vector3<f64>) -> ScanMatch {
+        let m = self.query(q);
+        if m.usable() {
+            return m;
+        }
+        self.query_along_ray(q, m.euclidean, Some(normal)).unwrap_or(m)
     }
 
     /// Evaluates the distance function at many points (parallel, order kept).

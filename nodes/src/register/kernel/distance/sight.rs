@@ -85,8 +85,8 @@ pub(super) struct Sight {
     tree: KdTree,
     /// Angular pitch (radians, at the optical axis).
     pitch: f64,
-    /// The points themselves, by the callers' indices.
-    points: Vec<[f64; 3]>,
+    /// Cosine of `params.max_normal_angle_deg`.
+    min_cos: f64,
     params: LineOfSight,
 }
 
@@ -103,10 +103,11 @@ pub(super) struct RayHit {
 }
 
 impl Sight {
-    /// Indexes `points` by their indices. Points with a non-finite coordinate
-    /// (the caller's way to leave one out) or at or behind the camera plane are
-    /// left out. `None` when fewer than two remain.
-    pub(super) fn build(points: Vec<[f64; 3]>, params: LineOfSight) -> Option<Self> {
+    /// Indexes `points` by their indices (the index keeps no copy of them:
+    /// [`hit`](Self::hit) asks the caller for a point by index). Points with a
+    /// non-finite coordinate (the caller's way to leave one out) or at or
+    /// behind the camera plane are left out. `None` when fewer than two remain.
+    pub(super) fn build(points: &[[f64; 3]], params: LineOfSight) -> Option<Self> {
         let ids: Vec<u32> = (0..points.len() as u32)
             .filter(|&i| points[i as usize].iter().all(|v| v.is_finite()) && points[i as usize][2] > 0.0)
             .collect();
@@ -139,12 +140,13 @@ impl Sight {
         let pitch = near[mid];
         let scaled: Vec<[f64; 3]> = dirs.iter().map(|d| [d[0] / pitch, d[1] / pitch, 0.0]).collect();
         let tree = KdTree::with_ids(&scaled, ids);
-        Some(Self { tree, pitch, points, params })
+        let min_cos = params.max_normal_angle_deg.to_radians().cos();
+        Some(Self { tree, pitch, min_cos, params })
     }
 
     /// Cosine of the largest angle between the query's normal and the decoded point's.
     pub(super) fn min_normal_cos(&self) -> f64 {
-        self.params.max_normal_angle_deg.to_radians().cos()
+        self.min_cos
     }
 
     /// Angular pixel pitch (radians).
@@ -158,8 +160,8 @@ impl Sight {
     /// the default, the point of `q`'s pixel), the one nearest the camera
     /// (the camera sees the nearest surface). `None` when no point is on the
     /// ray, or when `q` is more than `behind` behind it or more than `max_gap`
-    /// in front.
-    pub(super) fn hit(&self, q: &Vector3<f64>) -> Option<RayHit> {
+    /// in front. `point` gives an indexed point by its index.
+    pub(super) fn hit(&self, q: &Vector3<f64>, point: impl Fn(u32) -> [f64; 3]) -> Option<RayHit> {
         if q[2].is_nan() || q[2] <= 0.0 {
             return None;
         }
@@ -177,7 +179,7 @@ impl Sight {
                 continue;
             }
             let id = self.tree.ids()[pos];
-            let p = &self.points[id as usize];
+            let p = point(id);
             let t = dir[0] * p[0] + dir[1] * p[1] + dir[2] * p[2];
             if best.is_none_or(|(bt, _)| t < bt) {
                 best = Some((t, id));

@@ -381,31 +381,31 @@ fn line_of_sight_matches_a_bridged_crease_to_its_floor() {
 #[test]
 fn line_of_sight_limits_and_pitch() {
     let scan = pit_scan(6.0);
-    let pts: Vec<[f64; 3]> = scan.clone();
-    let s = sight::Sight::build(pts, LineOfSight::default()).unwrap();
+    let s = sight::Sight::build(&scan, LineOfSight::default()).unwrap();
+    let at = |i: u32| scan[i as usize];
     assert!((s.pitch() - 1e-3).abs() < 1e-9, "pitch {}", s.pitch());
     let dir = Vector3::new(0.2, -0.3, 500.0).normalize();
     let floor = 506.0 / dir[2];
     // In front by up to max_gap and behind by up to `behind`: matched with the signed gap.
     for (t, gap) in [(floor - 6.0, 6.0), (floor - 0.2, 0.2), (floor + 2.9, -2.9), (floor - 9.9, 9.9)] {
-        let h = s.hit(&(dir * t)).unwrap_or_else(|| panic!("no hit at gap {gap}"));
+        let h = s.hit(&(dir * t), at).unwrap_or_else(|| panic!("no hit at gap {gap}"));
         // The matched floor point is up to 0.75 pixel (0.38 mm) off the ray,
         // which changes its depth along this near-axial ray by under 1e-3 mm.
         assert!((h.gap - gap).abs() < 1e-3, "{} vs {gap}", h.gap);
     }
     // Occluded (more than 3 mm behind) or too far in front: no match.
-    assert!(s.hit(&(dir * (floor + 3.1))).is_none());
-    assert!(s.hit(&(dir * (floor - 10.5))).is_none());
+    assert!(s.hit(&(dir * (floor + 3.1)), at).is_none());
+    assert!(s.hit(&(dir * (floor - 10.5)), at).is_none());
     // Behind the camera plane: no match.
-    assert!(s.hit(&Vector3::new(0.0, 0.0, -5.0)).is_none());
+    assert!(s.hit(&Vector3::new(0.0, 0.0, -5.0), at).is_none());
     // Of two points on one ray, the one nearer the camera is what it sees.
     let two = vec![[0.0, 0.0, 500.0], [0.0, 0.0, 505.0], [1.0, 0.0, 500.0], [0.0, 1.0, 500.0], [1.0, 1.0, 500.0]];
-    let s2 = sight::Sight::build(two, LineOfSight { max_gap: 20.0, ..LineOfSight::default() }).unwrap();
-    let h = s2.hit(&Vector3::new(0.0, 0.0, 490.0)).unwrap();
+    let s2 = sight::Sight::build(&two, LineOfSight { max_gap: 20.0, ..LineOfSight::default() }).unwrap();
+    let h = s2.hit(&Vector3::new(0.0, 0.0, 490.0), |i| two[i as usize]).unwrap();
     assert_eq!(h.id, 0);
     assert!((h.gap - 10.0).abs() < 1e-9);
     // Non-finite points (left out by the caller) and points behind the camera are not indexed.
-    assert!(sight::Sight::build(vec![[f64::INFINITY; 3], [0.0, 0.0, -1.0], [0.0, 0.0, 500.0]], LineOfSight::default())
+    assert!(sight::Sight::build(&[[f64::INFINITY; 3], [0.0, 0.0, -1.0], [0.0, 0.0, 500.0]], LineOfSight::default())
         .is_none());
 }
 

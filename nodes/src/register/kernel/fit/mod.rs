@@ -1135,28 +1135,13 @@ fn evaluate_against(
             let s = &samples[k as usize];
             let u = crate::register::kernel::ffd::apply_weights(w, d);
             let y = s.pos + u;
-            let m = match kinds.map(|e| e[i].sight) {
-                None => {
-                    let m = scan.query(&y);
-                    if m.usable() || !scan.has_line_of_sight() {
-                        m
-                    } else {
-                        scan.query_along_ray(&y, m.euclidean, Some(&s.normal)).unwrap_or(m)
-                    }
-                }
-                Some(false) => scan.query(&y),
-                Some(true) => match scan.query_along_ray(&y, f64::NAN, Some(&s.normal)) {
+            let m = match kinds.map(|e| &e[i]) {
+                None => scan.query_or_along_ray(&y, &s.normal),
+                Some(e) if !e.sight => scan.query(&y),
+                Some(e) => match scan.query_along_ray(&y, f64::NAN, Some(&s.normal)) {
                     Some(m) => m,
                     None => {
-                        let e = &kinds.expect("kinds")[i];
-                        return Eval {
-                            r: params.max_distance,
-                            usable: false,
-                            normal: e.normal,
-                            pos: y,
-                            u,
-                            sight: true,
-                        };
+                        return Eval { r: params.max_distance, usable: false, normal: e.normal, pos: y, u, sight: true }
                     }
                 },
             };
