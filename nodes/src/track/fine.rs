@@ -84,7 +84,8 @@ impl Op for TrackFine {
          corrects the start before the fit and the fit's result after it, so that every visible vertex keeps the \
          texture intensity it had in the first frame: the distance data cannot see the skin sliding along itself. \
          Last, every vertex the scan measured moves along the normal of its nearest decoded point's local plane onto \
-         it (`surface_max_mm`): the shape detail the FFD's cells are too coarse for, without moving the vertex along \
+         it (`surface_max_mm`, widened per vertex by how far the base mesh was off the first frame's scan: \
+         `surface_first_mm`): the shape detail the FFD's cells are too coarse for, without moving the vertex along \
          the skin. Once every frame is fitted, each frame's non-rigid correction (fitted minus carried coarse, its rigid part \
          kept per frame) is averaged with its neighbours' over time, per vertex and only among frames where \
          neither the coarse tracker nor the fit moved the vertex (a bilateral filter in time: `smooth_*`), which \
@@ -92,7 +93,7 @@ impl Op for TrackFine {
          A frame whose fit keeps too few inliers is flagged in `quality` and keeps its starting mesh."
     }
     fn version(&self) -> u32 {
-        9
+        10
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![
@@ -164,7 +165,7 @@ impl Op for TrackFine {
             ),
         ];
         p.extend(photometric_param_decls());
-        p.push(surface_param_decl());
+        p.extend(surface_param_decls());
         p.extend(ffd_param_decls(2, 5));
         p
     }
@@ -229,6 +230,7 @@ impl Op for TrackFine {
         let smooth_shape = ctx.params.f64("smooth_shape_mm")?;
         let smooth_fit = ctx.params.f64("smooth_fit_mm")?;
         let surface_max = ctx.params.f64("surface_max_mm")?;
+        let surface_first = ctx.params.f64("surface_first_mm")?;
         let slide = Slide {
             weight: ctx.params.f64("slide_weight")?,
             sigma: ctx.params.f64("slide_gate_mm")?,
@@ -301,12 +303,18 @@ impl Op for TrackFine {
                 _ => None,
             };
             // The base mesh's signed distances to the first frame's scan: the reference
-            // of the sliding gate (none, and no gate, when that scan is unusable: the
+            // of the sliding gate and of the surface step's widening (none, and no gate, when that scan is unusable: the
             // frame itself is then flagged by its own fit below).
             let base_distances = match frames.first() {
-                Some(f0) if refine && slide.weight > 0.0 => gate_reference(f0, b, &params),
+                Some(f0) if refine && (slide.weight > 0.0 || surface_first > 0.0) => gate_reference(f0, b, &params),
                 _ => None,
             };
+            // Each vertex's widening of the surface step's limit: how far the base mesh
+            // was off the first frame's scan, up to surface_first_mm.
+            let first_offsets: Option<Vec<f64>> = base_distances
+                .as_ref()
+                .filter(|_| surface_first > 0.0)
+                .map(|r0| r0.iter().map(|d| d.map_or(0.0, |d| d.abs().min(surface_first))).collect());
             let fit_frame = |start: Vec<[f64; 3]>, f: &ScanFrame| -> (Vec<[f64; 3]>, FrameQuality) {
                 if !refine {
                     let q =
@@ -331,7 +339,7 @@ impl Op for TrackFine {
                 };
                 let constraints = project_features(&start, &feature_vertices, &sd);
                 let gated;
-                let fit_params = match &base_distances {
+                let fit_params = match base_distances.as_ref().filter(|_| slide.weight > 0.0) {
                     Some(r0) => {
                         let now = signed_distances(&sd, &start, params.max_distance);
                         let change: Vec<Option<f64>> =
@@ -376,8 +384,9 @@ impl Op for TrackFine {
                             _ => (r.vertices, q),
                         };
                         // Last, the detail the smooth FFD cannot bend to: every measured
-                        // vertex onto the scan's local plane, along its normal.
-                        (project_onto_scan(&v, &sd, surface_max).0, q)
+                        // vertex onto the scan's local plane, along its normal (as far as
+                        // surface_max_mm plus the vertex's first-frame offset).
+                        (project_onto_scan(&v, &sd, surface_max, first_offsets.as_deref()).0, q)
                     }
                     Err(e) => (start, FrameQuality { note: e.to_string(), ..FrameQuality::failed() }),
                 }
@@ -643,6 +652,24 @@ pub fn read_texture_pixels(
         }));
     }
     Ok(out)
+}
+
+fn surface_param_decls() -> [ParamDecl; 2] {
+    [
+        surface_param_decl(),
+        ParamDecl::new(
+            "surface_first_mm",
+            ParamTy::Float { min: Some(0.0), max: Some(10.0) },
+            5.0,
+            "widens surface_max_mm per vertex by how far the base mesh was off the first frame's scan (where the scan \
+             measured it: a usable match within max_distance_mm), up to this (mm). Detail of the subject's face that \
+             the FFD's cells cannot bend to is there in every frame (the alar grooves: fit.initial leaves vertices \
+             there 2.5-3.7 mm in front of a usable plane), while a wrong nearest plane at an expression's apex is not \
+             there at the first frame: a uniform surface_max_mm of 4 moved s2's mouth at the apex onto wrong planes \
+             (max 4.16 -> 6.21 mm). v10; paper.toml, 0 -> 5: fine drift 0.104 -> 0.101 mm, max 4.16 -> 4.07, \
+             surface 0.053 -> 0.049. 0 turns it off",
+        ),
+    ]
 }
 
 fn surface_param_decl() -> ParamDecl {

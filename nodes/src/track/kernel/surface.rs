@@ -40,16 +40,23 @@ pub fn foot_on_scan(x: [f64; 3], m: &ScanMatch, max_signed: f64, max_euclidean: 
 
 /// Moves every vertex of `vertices` that the scan measured (see the module
 /// documentation) along its nearest point's plane normal onto that plane.
-/// `max_mm` <= 0 moves none.
-pub fn project_onto_scan(vertices: &[[f64; 3]], scan: &ScanDistance, max_mm: f64) -> (Vec<[f64; 3]>, SurfaceReport) {
+/// `max_mm` <= 0 moves none. `extra`, when given (one entry per vertex), widens
+/// each vertex's limit to `max_mm + extra[v]`.
+pub fn project_onto_scan(
+    vertices: &[[f64; 3]],
+    scan: &ScanDistance,
+    max_mm: f64,
+    extra: Option<&[f64]>,
+) -> (Vec<[f64; 3]>, SurfaceReport) {
     if max_mm.is_nan() || max_mm <= 0.0 {
         return (vertices.to_vec(), SurfaceReport { moved: 0, mean_move: 0.0 });
     }
     let matches = scan.query_many(vertices);
     let mut out = Vec::with_capacity(vertices.len());
     let (mut moved, mut sum) = (0usize, 0.0f64);
-    for (x, m) in vertices.iter().zip(&matches) {
-        match foot_on_scan(*x, m, max_mm, max_mm) {
+    for (i, (x, m)) in vertices.iter().zip(&matches).enumerate() {
+        let limit = max_mm + extra.and_then(|e| e.get(i)).copied().unwrap_or(0.0);
+        match foot_on_scan(*x, m, limit, limit) {
             Some(q) => {
                 out.push(q);
                 moved += 1;
@@ -125,7 +132,7 @@ mod tests {
         let n_measured = v.len();
         v.push(on_sphere(r, -5.0, 5.0, 1.6)); // farther than max_mm
         v.push(on_sphere(r, 8.0, 0.0, 0.2)); // over the hole
-        let (out, rep) = project_onto_scan(&v, &scan, 1.0);
+        let (out, rep) = project_onto_scan(&v, &scan, 1.0, None);
         assert_eq!(rep.moved, n_measured, "{rep:?}");
         let before: f64 = offs.iter().map(|o| o.abs()).sum::<f64>() / n_measured as f64;
         assert!((rep.mean_move - before).abs() < 0.02, "{rep:?} against {before}");
@@ -152,8 +159,50 @@ mod tests {
         }
         assert_eq!(out[n_measured], v[n_measured], "a vertex farther than max_mm stays");
         assert_eq!(out[n_measured + 1], v[n_measured + 1], "a vertex over the hole stays");
-        let (same, none) = project_onto_scan(&v, &scan, 0.0);
+        let (same, none) = project_onto_scan(&v, &scan, 0.0, None);
         assert_eq!(same, v);
         assert_eq!(none, SurfaceReport { moved: 0, mean_move: 0.0 });
+    }
+
+    #[test]
+    fn a_vertex_may_move_as_far_as_its_first_frame_offset_widens_the_limit() {
+        let r = 80.0;
+        let scan = ScanDistance::build(&cap(r, 0.0), &ScanDistanceParams::default()).unwrap();
+        // Three vertices 3 mm outside the sphere, one 0.5 mm outside, one over the hole.
+        let v = vec![
+            on_sphere(r, -6.0, 0.0, 3.0),
+            on_sphere(r, -6.0, 4.0, 3.0),
+            on_sphere(r, 0.0, -6.0, 3.0),
+            on_sphere(r, 3.0, 3.0, 0.5),
+            on_sphere(r, 8.0, 0.0, 3.0),
+        ];
+        // Without a widening, only the vertex within 1 mm moves.
+        let (plain, rep) = project_onto_scan(&v, &scan, 1.0, None);
+        assert_eq!(rep.moved, 1, "{rep:?}");
+        assert_eq!(plain[..3], v[..3]);
+        assert!(sphere_error(r, plain[3]).abs() < 0.01);
+        // Widened by 2.5 mm (3.5 in all), the first and the fourth move; by 1.5 mm
+        // (2.5 in all) the second stays; the third has no widening; over the hole
+        // nothing moves whatever the limit.
+        let extra = [2.5, 1.5, 0.0, 0.0, 9.0];
+        let (out, rep) = project_onto_scan(&v, &scan, 1.0, Some(&extra));
+        assert_eq!(rep.moved, 2, "{rep:?}");
+        assert!(sphere_error(r, out[0]).abs() < 0.01, "{} mm off after", sphere_error(r, out[0]));
+        assert!((rep.mean_move - (3.0 + 0.5) / 2.0).abs() < 0.01, "{rep:?}");
+        assert_eq!(out[1], v[1]);
+        assert_eq!(out[2], v[2]);
+        assert_eq!(out[4], v[4]);
+        // Along the normal: the widened vertex keeps its place on the sphere.
+        let c = [0.0, 0.0, 600.0 + r];
+        let dir = |p: [f64; 3]| {
+            let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+            let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            [d[0] / l, d[1] / l, d[2] / l]
+        };
+        let (a, b) = (dir(v[0]), dir(out[0]));
+        let cos = a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+        assert!(cos > 1.0 - 1e-8, "slid {} rad along the sphere", cos.min(1.0).acos());
+        // A first-frame offset does not turn the step on when max_mm is 0.
+        assert_eq!(project_onto_scan(&v, &scan, 0.0, Some(&extra)).0, v);
     }
 }
