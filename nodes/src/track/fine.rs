@@ -93,7 +93,7 @@ impl Op for TrackFine {
          A frame whose fit keeps too few inliers is flagged in `quality` and keeps its starting mesh."
     }
     fn version(&self) -> u32 {
-        10
+        11
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![
@@ -303,18 +303,18 @@ impl Op for TrackFine {
                 _ => None,
             };
             // The base mesh's signed distances to the first frame's scan: the reference
-            // of the sliding gate and of the surface step's widening (none, and no gate, when that scan is unusable: the
+            // of the sliding gate (none, and no gate, when that scan is unusable: the
             // frame itself is then flagged by its own fit below).
             let base_distances = match frames.first() {
-                Some(f0) if refine && (slide.weight > 0.0 || surface_first > 0.0) => gate_reference(f0, b, &params),
+                Some(f0) if refine && slide.weight > 0.0 => gate_reference(f0, b, &params),
                 _ => None,
             };
             // Each vertex's widening of the surface step's limit: how far the base mesh
             // was off the first frame's scan, up to surface_first_mm.
-            let first_offsets: Option<Vec<f64>> = base_distances
-                .as_ref()
-                .filter(|_| surface_first > 0.0)
-                .map(|r0| r0.iter().map(|d| d.map_or(0.0, |d| d.abs().min(surface_first))).collect());
+            let first_offsets = match frames.first() {
+                Some(f0) if refine && surface_first > 0.0 => first_frame_offsets(f0, b, &params, surface_first),
+                _ => None,
+            };
             let fit_frame = |start: Vec<[f64; 3]>, f: &ScanFrame| -> (Vec<[f64; 3]>, FrameQuality) {
                 if !refine {
                     let q =
@@ -339,7 +339,7 @@ impl Op for TrackFine {
                 };
                 let constraints = project_features(&start, &feature_vertices, &sd);
                 let gated;
-                let fit_params = match base_distances.as_ref().filter(|_| slide.weight > 0.0) {
+                let fit_params = match &base_distances {
                     Some(r0) => {
                         let now = signed_distances(&sd, &start, params.max_distance);
                         let change: Vec<Option<f64>> =
@@ -494,6 +494,28 @@ fn gate_reference(first: &ScanFrame, base: &[[f64; 3]], params: &FitParams) -> O
     let scan: Vec<[f64; 3]> = first.points.iter().map(|p| p.xyz).collect();
     let sd = ScanDistance::build(&scan, &params.distance).ok()?;
     Some(signed_distances(&sd, base, params.max_distance))
+}
+
+/// The surface step's per-vertex widening: how far each vertex of `base` is from
+/// `first`'s scan along its nearest point's plane normal, up to `cap`, where the foot
+/// point is on the data (a rim point's plane counts: the step accepts it for such a
+/// vertex), and 0 elsewhere; `None` when that scan cannot give a distance function.
+fn first_frame_offsets(first: &ScanFrame, base: &[[f64; 3]], params: &FitParams, cap: f64) -> Option<Vec<f64>> {
+    let scan: Vec<[f64; 3]> = first.points.iter().map(|p| p.xyz).collect();
+    let sd = ScanDistance::build(&scan, &params.distance).ok()?;
+    Some(
+        sd.query_many(base)
+            .into_iter()
+            .map(|m| {
+                let d = m.signed.abs();
+                if !m.off_surface && d <= params.max_distance && m.euclidean <= params.max_distance {
+                    d.min(cap)
+                } else {
+                    0.0
+                }
+            })
+            .collect(),
+    )
 }
 
 /// Each vertex's signed distance to the scan, `None` over a hole, at the scan's
@@ -661,13 +683,15 @@ fn surface_param_decls() -> [ParamDecl; 2] {
             "surface_first_mm",
             ParamTy::Float { min: Some(0.0), max: Some(10.0) },
             5.0,
-            "widens surface_max_mm per vertex by how far the base mesh was off the first frame's scan (where the scan \
-             measured it: a usable match within max_distance_mm), up to this (mm). Detail of the subject's face that \
-             the FFD's cells cannot bend to is there in every frame (the alar grooves: fit.initial leaves vertices \
-             there 2.5-3.7 mm in front of a usable plane), while a wrong nearest plane at an expression's apex is not \
-             there at the first frame: a uniform surface_max_mm of 4 moved s2's mouth at the apex onto wrong planes \
-             (max 4.16 -> 6.21 mm). v10; paper.toml, 0 -> 5: fine drift 0.104 -> 0.101 mm, max 4.16 -> 4.07, \
-             surface 0.053 -> 0.049. 0 turns it off",
+            "widens surface_max_mm per vertex by how far the base mesh was off the first frame's scan (the distance to \
+             its nearest point's plane, where the foot point is on the data), up to this (mm). Detail of the \
+             subject's face that the FFD's cells cannot bend to is there in every frame (the alar grooves: \
+             fit.initial leaves vertices there 1-3.7 mm in front of the plane), while a wrong nearest plane at an \
+             expression's apex is not there at the first frame: a uniform surface_max_mm of 4 moved s2's mouth at \
+             the apex onto wrong planes (max 4.16 -> 6.21 mm). A vertex widened beyond surface_max_mm also takes a \
+             rim point's plane with the foot on the data (v11): the rim flags at a hole's edge change from frame to \
+             frame, and refusing them made such a vertex jump back in those frames. paper.toml, 0 -> 5: fine drift \
+             0.104 -> 0.099 mm, max 2.93 / 4.16 / 3.99 -> 2.87 / 4.07 / 2.36, surface 0.053 -> 0.047. 0 turns it off",
         ),
     ]
 }

@@ -55,7 +55,12 @@ pub fn project_onto_scan(
     let mut out = Vec::with_capacity(vertices.len());
     let (mut moved, mut sum) = (0usize, 0.0f64);
     for (i, (x, m)) in vertices.iter().zip(&matches).enumerate() {
-        let limit = max_mm + extra.and_then(|e| e.get(i)).copied().unwrap_or(0.0);
+        let widen = extra.and_then(|e| e.get(i)).copied().unwrap_or(0.0);
+        let limit = max_mm + widen;
+        // A vertex widened beyond max_mm also takes a rim point's plane, with the foot
+        // on the data: the rim flags at a hole's edge change from frame to frame.
+        let m =
+            if widen > max_mm && m.at_boundary && !m.off_surface { &ScanMatch { at_boundary: false, ..*m } } else { m };
         match foot_on_scan(*x, m, limit, limit) {
             Some(q) => {
                 out.push(q);
@@ -204,5 +209,43 @@ mod tests {
         assert!(cos > 1.0 - 1e-8, "slid {} rad along the sphere", cos.min(1.0).acos());
         // A first-frame offset does not turn the step on when max_mm is 0.
         assert_eq!(project_onto_scan(&v, &scan, 0.0, Some(&extra)).0, v);
+    }
+
+    #[test]
+    fn a_widened_vertex_also_takes_a_rim_points_plane_with_the_foot_on_the_data() {
+        let r = 80.0;
+        let scan = ScanDistance::build(&cap(r, 0.0), &ScanDistanceParams::default()).unwrap();
+        // Vertices 2.5 mm outside the sphere around the hole at (8, 0), radius 4.
+        let mut v = Vec::new();
+        for k in 0..72 {
+            let a = k as f64 * std::f64::consts::PI / 36.0;
+            for rho in [4.1, 4.3, 4.6] {
+                v.push(on_sphere(r, 8.0 + rho * a.cos(), rho * a.sin(), 2.5));
+            }
+        }
+        let matches = scan.query_many(&v);
+        let rim: Vec<usize> = (0..v.len()).filter(|&i| matches[i].at_boundary && !matches[i].off_surface).collect();
+        assert!(rim.len() >= 10, "{} vertices match a rim point with the foot on the data", rim.len());
+        // Widened by 2 mm (3 in all) they move onto the rim point's plane; the sphere's
+        // rim planes are the sphere's tangent planes to within the curvature.
+        let wide = vec![2.0; v.len()];
+        let (out, _) = project_onto_scan(&v, &scan, 1.0, Some(&wide));
+        for &i in &rim {
+            let e = sphere_error(r, out[i]);
+            assert!(e.abs() < 0.05, "vertex {i}: {e} mm off the sphere after");
+        }
+        // Widened by no more than max_mm, a rim match is refused as before.
+        let narrow = vec![1.0; v.len()];
+        let (kept, _) = project_onto_scan(&v, &scan, 3.0, Some(&narrow));
+        let (plain, _) = project_onto_scan(&v, &scan, 4.0, None);
+        for &i in &rim {
+            assert_eq!(kept[i], v[i], "vertex {i}");
+            assert_eq!(plain[i], v[i], "vertex {i}");
+        }
+        // A match whose foot is beyond the data stays refused whatever the widening.
+        let over: Vec<usize> = (0..v.len()).filter(|&i| matches[i].off_surface).collect();
+        for &i in &over {
+            assert_eq!(out[i], v[i], "vertex {i} over the hole");
+        }
     }
 }
