@@ -8,7 +8,7 @@ use rayon::prelude::*;
 use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Params, Partition, PortDecl, RunCtx};
 
 use crate::io;
-use crate::register::kernel::distance::ScanDistance;
+use crate::register::kernel::distance::{ScanDistance, ScanMatch};
 use crate::register::kernel::fit::vertex_normals;
 use crate::register::kernel::fit::{fit_with_scan, FitParams};
 use crate::register::op::{ffd_param_decls, ffd_params, read_scans, subject_mesh, tracked_mesh_table, ScanFrame};
@@ -16,7 +16,7 @@ use crate::rig::Camera;
 use crate::track::kernel::photometric::{self, PhotometricParams, TextureFrame, TexturedPixel};
 use crate::track::kernel::slide::slide_gates;
 use crate::track::kernel::smooth::smooth_corrections;
-use crate::track::kernel::surface::{foot_on_scan, project_onto_scan};
+use crate::track::kernel::surface::{first_frame_widening, foot_on_scan, project_onto_scan};
 
 /// Reads a `stencils` table: one (parent, weight) list per fine vertex, in vertex order.
 pub fn read_stencils(batch: &arrow_array::RecordBatch, port: &str) -> Result<Vec<Vec<(u32, f64)>>, OpError> {
@@ -305,16 +305,20 @@ impl Op for TrackFine {
             // The base mesh's signed distances to the first frame's scan: the reference
             // of the sliding gate (none, and no gate, when that scan is unusable: the
             // frame itself is then flagged by its own fit below).
-            let base_distances = match frames.first() {
-                Some(f0) if refine && slide.weight > 0.0 => gate_reference(f0, b, &params),
+            let first_matches = match frames.first() {
+                Some(f0) if refine && (slide.weight > 0.0 || surface_first > 0.0) => {
+                    first_frame_matches(f0, b, &params)
+                }
                 _ => None,
             };
+            let base_distances =
+                first_matches.as_deref().filter(|_| slide.weight > 0.0).map(|m| gate_distances(m, params.max_distance));
             // Each vertex's widening of the surface step's limit: how far the base mesh
             // was off the first frame's scan, up to surface_first_mm.
-            let first_offsets = match frames.first() {
-                Some(f0) if refine && surface_first > 0.0 => first_frame_offsets(f0, b, &params, surface_first),
-                _ => None,
-            };
+            let first_offsets = first_matches
+                .as_deref()
+                .filter(|_| surface_first > 0.0)
+                .map(|m| first_frame_widening(m, params.max_distance, surface_first));
             let fit_frame = |start: Vec<[f64; 3]>, f: &ScanFrame| -> (Vec<[f64; 3]>, FrameQuality) {
                 if !refine {
                     let q =
@@ -488,43 +492,24 @@ struct Slide {
     radius: f64,
 }
 
-/// The sliding gate's reference: the base mesh's signed distances to `first`'s
-/// scan, or `None` when that scan cannot give a distance function (too few points).
-fn gate_reference(first: &ScanFrame, base: &[[f64; 3]], params: &FitParams) -> Option<Vec<Option<f64>>> {
+/// The base mesh's matches on `first`'s scan (the reference of the sliding gate and
+/// of the surface step's widening), or `None` when that scan cannot give a distance
+/// function (too few points).
+fn first_frame_matches(first: &ScanFrame, base: &[[f64; 3]], params: &FitParams) -> Option<Vec<ScanMatch>> {
     let scan: Vec<[f64; 3]> = first.points.iter().map(|p| p.xyz).collect();
     let sd = ScanDistance::build(&scan, &params.distance).ok()?;
-    Some(signed_distances(&sd, base, params.max_distance))
-}
-
-/// The surface step's per-vertex widening: how far each vertex of `base` is from
-/// `first`'s scan along its nearest point's plane normal, up to `cap`, where the foot
-/// point is on the data (a rim point's plane counts: the step accepts it for such a
-/// vertex), and 0 elsewhere; `None` when that scan cannot give a distance function.
-fn first_frame_offsets(first: &ScanFrame, base: &[[f64; 3]], params: &FitParams, cap: f64) -> Option<Vec<f64>> {
-    let scan: Vec<[f64; 3]> = first.points.iter().map(|p| p.xyz).collect();
-    let sd = ScanDistance::build(&scan, &params.distance).ok()?;
-    Some(
-        sd.query_many(base)
-            .into_iter()
-            .map(|m| {
-                let d = m.signed.abs();
-                if !m.off_surface && d <= params.max_distance && m.euclidean <= params.max_distance {
-                    d.min(cap)
-                } else {
-                    0.0
-                }
-            })
-            .collect(),
-    )
+    Some(sd.query_many(base))
 }
 
 /// Each vertex's signed distance to the scan, `None` over a hole, at the scan's
 /// rim or farther than `max_distance`.
 fn signed_distances(sd: &ScanDistance, vertices: &[[f64; 3]], max_distance: f64) -> Vec<Option<f64>> {
-    sd.query_many(vertices)
-        .into_iter()
-        .map(|m| (m.usable() && m.signed.abs() <= max_distance).then_some(m.signed))
-        .collect()
+    gate_distances(&sd.query_many(vertices), max_distance)
+}
+
+/// [`signed_distances`] from the matches.
+fn gate_distances(matches: &[ScanMatch], max_distance: f64) -> Vec<Option<f64>> {
+    matches.iter().map(|m| (m.usable() && m.signed.abs() <= max_distance).then_some(m.signed)).collect()
 }
 
 /// Subject, frame, camera image, fine vertices, quality.
@@ -789,13 +774,15 @@ mod tests {
         let params = FitParams::tracking();
         // A vertex 0.3 mm in front of a 20 x 20 mm plane, one over its middle, one far off.
         let base = [[10.0, 10.0, 499.7], [10.0, 10.0, 500.0], [10.0, 10.0, 560.0]];
-        let r = gate_reference(&plane_frame(41), &base, &params).expect("a usable scan");
+        let gate =
+            |f: &ScanFrame| first_frame_matches(f, &base, &params).map(|m| gate_distances(&m, params.max_distance));
+        let r = gate(&plane_frame(41)).expect("a usable scan");
         assert!((r[0].unwrap().abs() - 0.3).abs() < 1e-9, "{r:?}");
         assert!(r[1].unwrap().abs() < 1e-9, "{r:?}");
         assert_eq!(r[2], None, "beyond max_distance: {r:?}");
         // A first frame of one point gives no distance function: no gate, no error.
-        assert_eq!(gate_reference(&plane_frame(1), &base, &params), None);
+        assert_eq!(gate(&plane_frame(1)), None);
         let empty = ScanFrame { frame: 0, image: None, points: Vec::new() };
-        assert_eq!(gate_reference(&empty, &base, &params), None);
+        assert_eq!(gate(&empty), None);
     }
 }

@@ -17,6 +17,13 @@
 //! ([`ScanMatch::usable`]), and both the plane distance and the distance to
 //! that nearest point are at most `max_mm`. A vertex over a hole, or farther
 //! from the scan than the tracker's own error, keeps its place.
+//!
+//! The limit can be widened per vertex by how far the base mesh was off the
+//! first frame's scan ([`first_frame_widening`]): detail of the subject's face
+//! the FFD cannot bend to (a crease a few millimetres wide) is there in every
+//! frame, a wrong match at an expression's apex is not. A vertex widened beyond
+//! `max_mm` also takes a rim point's plane, with the foot point on the data,
+//! since the rim flags at a hole's edge change from frame to frame.
 
 use crate::register::kernel::distance::{ScanDistance, ScanMatch};
 
@@ -33,9 +40,35 @@ pub struct SurfaceReport {
 /// measured it there: the match is usable (no rim, not across a hole), its distance
 /// is finite and at most `max_signed`, and the nearest point is within `max_euclidean`.
 pub fn foot_on_scan(x: [f64; 3], m: &ScanMatch, max_signed: f64, max_euclidean: f64) -> Option<[f64; 3]> {
+    foot(x, m, max_signed, max_euclidean, false)
+}
+
+/// [`foot_on_scan`]; with `rim`, a rim point's plane counts too when the foot
+/// point is on the data.
+fn foot(x: [f64; 3], m: &ScanMatch, max_signed: f64, max_euclidean: f64, rim: bool) -> Option<[f64; 3]> {
     let d = m.signed;
-    (m.usable() && d.is_finite() && d.abs() <= max_signed && m.euclidean <= max_euclidean)
+    let measured = m.usable() || (rim && !m.off_surface);
+    (measured && d.is_finite() && d.abs() <= max_signed && m.euclidean <= max_euclidean)
         .then(|| [x[0] - d * m.normal.x, x[1] - d * m.normal.y, x[2] - d * m.normal.z])
+}
+
+/// The per-vertex widening of [`project_onto_scan`]'s limit from the first
+/// frame's matches of the base mesh: each vertex's distance to its nearest
+/// point's plane, up to `cap`, where the foot point is on the data (a rim
+/// point's plane counts, as the step takes it for a widened vertex) and both
+/// distances are at most `max_distance`; 0 elsewhere.
+pub fn first_frame_widening(matches: &[ScanMatch], max_distance: f64, cap: f64) -> Vec<f64> {
+    matches
+        .iter()
+        .map(|m| {
+            let d = m.signed.abs();
+            if !m.off_surface && d <= max_distance && m.euclidean <= max_distance {
+                d.min(cap)
+            } else {
+                0.0
+            }
+        })
+        .collect()
 }
 
 /// Moves every vertex of `vertices` that the scan measured (see the module
@@ -51,6 +84,7 @@ pub fn project_onto_scan(
     if max_mm.is_nan() || max_mm <= 0.0 {
         return (vertices.to_vec(), SurfaceReport { moved: 0, mean_move: 0.0 });
     }
+    debug_assert!(extra.is_none_or(|e| e.len() == vertices.len()), "one widening per vertex");
     let matches = scan.query_many(vertices);
     let mut out = Vec::with_capacity(vertices.len());
     let (mut moved, mut sum) = (0usize, 0.0f64);
@@ -59,9 +93,7 @@ pub fn project_onto_scan(
         let limit = max_mm + widen;
         // A vertex widened beyond max_mm also takes a rim point's plane, with the foot
         // on the data: the rim flags at a hole's edge change from frame to frame.
-        let m =
-            if widen > max_mm && m.at_boundary && !m.off_surface { &ScanMatch { at_boundary: false, ..*m } } else { m };
-        match foot_on_scan(*x, m, limit, limit) {
+        match foot(*x, m, limit, limit, widen > max_mm) {
             Some(q) => {
                 out.push(q);
                 moved += 1;
