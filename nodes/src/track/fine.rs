@@ -3,6 +3,7 @@
 
 use std::collections::BTreeMap;
 
+use nalgebra::Matrix3;
 use rayon::prelude::*;
 
 use faceflow_engine::{Inputs, Op, OpError, Outputs, ParamDecl, ParamTy, Params, Partition, PortDecl, RunCtx};
@@ -11,12 +12,16 @@ use crate::io;
 use crate::register::kernel::distance::{ScanDistance, ScanMatch};
 use crate::register::kernel::fit::vertex_normals;
 use crate::register::kernel::fit::{fit_with_scan, FitParams};
+use crate::register::kernel::rigid::{procrustes, ScaleMode};
 use crate::register::op::{ffd_param_decls, ffd_params, read_scans, subject_mesh, tracked_mesh_table, ScanFrame};
 use crate::rig::Camera;
 use crate::track::kernel::photometric::{self, PhotometricParams, TextureFrame, TexturedPixel};
 use crate::track::kernel::slide::slide_gates;
 use crate::track::kernel::smooth::smooth_corrections;
-use crate::track::kernel::surface::{first_frame_widening, foot_on_scan, project_onto_scan};
+use crate::track::kernel::surface::{
+    carry_corrections, first_frame_corrections, first_frame_widening, foot_on_scan, project_onto_scan,
+    remaining_widening,
+};
 
 /// Reads a `stencils` table: one (parent, weight) list per fine vertex, in vertex order.
 pub fn read_stencils(batch: &arrow_array::RecordBatch, port: &str) -> Result<Vec<Vec<(u32, f64)>>, OpError> {
@@ -85,7 +90,8 @@ impl Op for TrackFine {
          texture intensity it had in the first frame: the distance data cannot see the skin sliding along itself. \
          Last, every vertex the scan measured moves along the normal of its nearest decoded point's local plane onto \
          it (`surface_max_mm`, widened per vertex by how far the base mesh was off the first frame's scan: \
-         `surface_first_mm`): the shape detail the FFD's cells are too coarse for, without moving the vertex along \
+         `surface_first_mm`, a correction the first frame needed carried into every frame by the head's \
+         rotation: `surface_first_mode`): the shape detail the FFD's cells are too coarse for, without moving the vertex along \
          the skin. Once every frame is fitted, each frame's non-rigid correction (fitted minus carried coarse, its rigid part \
          kept per frame) is averaged with its neighbours' over time, per vertex and only among frames where \
          neither the coarse tracker nor the fit moved the vertex (a bilateral filter in time: `smooth_*`), which \
@@ -93,7 +99,7 @@ impl Op for TrackFine {
          A frame whose fit keeps too few inliers is flagged in `quality` and keeps its starting mesh."
     }
     fn version(&self) -> u32 {
-        11
+        12
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![
@@ -231,6 +237,7 @@ impl Op for TrackFine {
         let smooth_fit = ctx.params.f64("smooth_fit_mm")?;
         let surface_max = ctx.params.f64("surface_max_mm")?;
         let surface_first = ctx.params.f64("surface_first_mm")?;
+        let surface_carry = ctx.params.str("surface_first_mode")? == "carry";
         let slide = Slide {
             weight: ctx.params.f64("slide_weight")?,
             sigma: ctx.params.f64("slide_gate_mm")?,
@@ -319,6 +326,17 @@ impl Op for TrackFine {
                 .as_deref()
                 .filter(|_| surface_first > 0.0)
                 .map(|m| first_frame_widening(m, params.max_distance, surface_first));
+            // With surface_first_mode = "carry", the widened vertices' first-frame
+            // corrections, carried into every frame by the head's rotation; their own
+            // limit in each frame's step is then surface_max_mm alone.
+            let carried = match (&first_matches, &first_offsets) {
+                (Some(m), Some(w)) if surface_carry => Some(first_frame_corrections(m, w, surface_max)),
+                _ => None,
+            };
+            let step_offsets: Option<Vec<f64>> = match (&first_offsets, &carried) {
+                (Some(w), Some(c)) => Some(remaining_widening(w, c)),
+                (w, _) => w.clone(),
+            };
             let fit_frame = |start: Vec<[f64; 3]>, f: &ScanFrame| -> (Vec<[f64; 3]>, FrameQuality) {
                 if !refine {
                     let q =
@@ -326,6 +344,10 @@ impl Op for TrackFine {
                     return (start, q);
                 }
                 let scan: Vec<[f64; 3]> = f.points.iter().map(|p| p.xyz).collect();
+                // The head's rotation from the base mesh to this frame's start.
+                let rotation = carried.as_ref().map(|_| {
+                    procrustes(b, &start, ScaleMode::Fixed).map(|t| t.rotation).unwrap_or_else(|_| Matrix3::identity())
+                });
                 let sd = match ScanDistance::build(&scan, &params.distance) {
                     Ok(sd) => sd,
                     Err(e) => return (start, FrameQuality { note: e.to_string(), ..FrameQuality::failed() }),
@@ -390,7 +412,11 @@ impl Op for TrackFine {
                         // Last, the detail the smooth FFD cannot bend to: every measured
                         // vertex onto the scan's local plane, along its normal (as far as
                         // surface_max_mm plus the vertex's first-frame offset).
-                        (project_onto_scan(&v, &sd, surface_max, first_offsets.as_deref()).0, q)
+                        let v = match (&carried, &rotation) {
+                            (Some(c), Some(r)) => carry_corrections(&v, c, r),
+                            _ => v,
+                        };
+                        (project_onto_scan(&v, &sd, surface_max, step_offsets.as_deref()).0, q)
                     }
                     Err(e) => (start, FrameQuality { note: e.to_string(), ..FrameQuality::failed() }),
                 }
@@ -661,9 +687,22 @@ pub fn read_texture_pixels(
     Ok(out)
 }
 
-fn surface_param_decls() -> [ParamDecl; 2] {
+fn surface_param_decls() -> [ParamDecl; 3] {
     [
         surface_param_decl(),
+        ParamDecl::new(
+            "surface_first_mode",
+            ParamTy::Choice(vec!["frame", "carry"]),
+            "carry",
+            "how a vertex that surface_first_mm widened beyond surface_max_mm reaches the scan in each frame: `carry` \
+             (v12) moves it by its first-frame correction (base mesh onto the first frame's plane), turned by the \
+             head's rotation from the base mesh to the frame's start, then lets the frame's own step move it within \
+             surface_max_mm alone; `frame` (v10, v11) takes the frame's nearest plane within the widened limit, and \
+             such a vertex jumped back by its whole offset in every frame whose nearest point there is flagged (a \
+             hole's rim) or across a hole. paper.toml's tracking, max (s1 / s2 / s3) frame -> carry: 2.87 / 4.07 / \
+             2.36 -> 2.87 / 4.07 / 2.29 mm; the same capture with click_noise_px 0: 5.69 / 3.97 / 4.13 -> 2.97 / \
+             3.02 / 2.14; without the six mouth landmarks: 3.71 / 3.64 / 3.76 -> 2.98 / 3.48 / 2.06 (docs/tracking.md)",
+        ),
         ParamDecl::new(
             "surface_first_mm",
             ParamTy::Float { min: Some(0.0), max: Some(10.0) },

@@ -23,7 +23,12 @@
 //! the FFD cannot bend to (a crease a few millimetres wide) is there in every
 //! frame, a wrong match at an expression's apex is not. A vertex widened beyond
 //! `max_mm` also takes a rim point's plane, with the foot point on the data,
-//! since the rim flags at a hole's edge change from frame to frame.
+//! since the rim flags at a hole's edge change from frame to frame. Or, since
+//! the crease does not change with the expression, such a vertex's first-frame
+//! correction is carried into every frame ([`first_frame_corrections`],
+//! [`carry_corrections`]) and the frame's own step moves it within `max_mm`
+//! alone ([`remaining_widening`]): a frame whose data under the vertex is
+//! flagged or missing then does not send it back.
 
 use crate::register::kernel::distance::{ScanDistance, ScanMatch};
 
@@ -69,6 +74,50 @@ pub fn first_frame_widening(matches: &[ScanMatch], max_distance: f64, cap: f64) 
             }
         })
         .collect()
+}
+
+/// The first frame's correction of each vertex that [`first_frame_widening`]
+/// widened beyond `max_mm`: the move from the base mesh onto its nearest point's
+/// plane on the first frame's scan (`-signed * normal`), when the widened limit
+/// reaches that plane; `None` for every other vertex.
+pub fn first_frame_corrections(matches: &[ScanMatch], widening: &[f64], max_mm: f64) -> Vec<Option<[f64; 3]>> {
+    matches
+        .iter()
+        .zip(widening)
+        .map(|(m, &w)| {
+            let d = m.signed;
+            (w > max_mm && d.is_finite() && d.abs() <= max_mm + w)
+                .then(|| [-d * m.normal.x, -d * m.normal.y, -d * m.normal.z])
+        })
+        .collect()
+}
+
+/// Adds each vertex's first-frame correction, turned by `rotation` (the head's
+/// rotation from the base mesh to this frame), to `vertices`; vertices without a
+/// correction stay.
+pub fn carry_corrections(
+    vertices: &[[f64; 3]],
+    corrections: &[Option<[f64; 3]>],
+    rotation: &nalgebra::Matrix3<f64>,
+) -> Vec<[f64; 3]> {
+    vertices
+        .iter()
+        .zip(corrections)
+        .map(|(x, c)| match c {
+            Some(c) => {
+                let r = rotation * nalgebra::Vector3::from(*c);
+                [x[0] + r.x, x[1] + r.y, x[2] + r.z]
+            }
+            None => *x,
+        })
+        .collect()
+}
+
+/// The widening left for each frame's step once the corrections of
+/// [`first_frame_corrections`] are carried: none for a vertex that carries one
+/// (its own limit is then `max_mm` alone), `widening` for the others.
+pub fn remaining_widening(widening: &[f64], corrections: &[Option<[f64; 3]>]) -> Vec<f64> {
+    widening.iter().zip(corrections).map(|(w, c)| if c.is_some() { 0.0 } else { *w }).collect()
 }
 
 /// Moves every vertex of `vertices` that the scan measured (see the module
@@ -121,12 +170,17 @@ mod tests {
     /// grid in x, y, with noise of up to `amp` mm along z; points within 4 mm of
     /// (8, 0) are left out (a hole).
     fn cap(r: f64, amp: f64) -> Vec<[f64; 3]> {
+        cap_with_hole(r, amp, [8.0, 0.0])
+    }
+
+    /// [`cap`] with the hole around `hole` (x, y) instead.
+    fn cap_with_hole(r: f64, amp: f64, hole: [f64; 2]) -> Vec<[f64; 3]> {
         let mut pts = Vec::new();
         let mut k = 0;
         for j in -100..=100 {
             for i in -100..=100 {
                 let (x, y) = (0.3 * i as f64, 0.3 * j as f64);
-                if (x - 8.0).hypot(y) < 4.0 {
+                if (x - hole[0]).hypot(y - hole[1]) < 4.0 {
                     continue;
                 }
                 let z = 600.0 + r - (r * r - x * x - y * y).sqrt();
@@ -279,5 +333,64 @@ mod tests {
         for &i in &over {
             assert_eq!(out[i], v[i], "vertex {i} over the hole");
         }
+    }
+
+    #[test]
+    fn a_carried_first_frame_correction_reaches_the_surface_where_a_later_scan_has_a_hole() {
+        use nalgebra::{Rotation3, Vector3};
+        let r = 80.0;
+        let first = ScanDistance::build(&cap(r, 0.0), &ScanDistanceParams::default()).unwrap();
+        // Two vertices the generic shape leaves 3 and 2.5 mm outside the first frame's
+        // sphere (a crease it cannot bend into), one 0.5 mm outside, one over the hole.
+        let base = vec![
+            on_sphere(r, -6.0, 0.0, 3.0),
+            on_sphere(r, -6.0, 5.0, 2.5),
+            on_sphere(r, 3.0, 3.0, 0.5),
+            on_sphere(r, 8.0, 0.0, 3.0),
+        ];
+        let m0 = first.query_many(&base);
+        let widening = first_frame_widening(&m0, 10.0, 5.0);
+        let corr = first_frame_corrections(&m0, &widening, 1.0);
+        // Only the vertices widened beyond max_mm carry a correction, and it is the
+        // move onto the first frame's plane.
+        assert!(corr[0].is_some() && corr[1].is_some(), "{corr:?}");
+        assert_eq!(corr[2], None, "within max_mm: the frame's own step reaches it");
+        assert_eq!(corr[3], None, "over the hole: no correction");
+        for i in 0..2 {
+            let c = corr[i].unwrap();
+            let on = [base[i][0] + c[0], base[i][1] + c[1], base[i][2] + c[2]];
+            assert!(sphere_error(r, on).abs() < 0.01, "vertex {i}: {} mm off at the first frame", sphere_error(r, on));
+        }
+        // A later frame: the head turned by 12 degrees and moved; that frame's scan has a
+        // hole under vertex 0 instead. The fit brings the vertices with the head (still
+        // off the surface by the same crease).
+        let rot = Rotation3::from_axis_angle(&Vector3::y_axis(), 12f64.to_radians())
+            * Rotation3::from_axis_angle(&Vector3::x_axis(), -5f64.to_radians());
+        let t = Vector3::new(6.0, -4.0, 3.0);
+        let mv = |p: [f64; 3]| {
+            let q = rot * Vector3::from(p) + t;
+            [q.x, q.y, q.z]
+        };
+        let later: Vec<[f64; 3]> = cap_with_hole(r, 0.0, [-6.0, 0.0]).into_iter().map(mv).collect();
+        let scan = ScanDistance::build(&later, &ScanDistanceParams::default()).unwrap();
+        let v: Vec<[f64; 3]> = base.iter().copied().map(mv).collect();
+        let centre = rot * Vector3::new(0.0, 0.0, 600.0 + r) + t;
+        let err = |p: [f64; 3]| (Vector3::from(p) - centre).norm() - r;
+        // The frame's own planes cannot reach vertex 0 (its foot is in the hole).
+        let (own, _) = project_onto_scan(&v, &scan, 1.0, Some(&widening));
+        assert!((err(own[0]) - 3.0).abs() < 0.01, "{} mm off", err(own[0]));
+        // Carried by the head's rotation, both corrections land on the moved sphere,
+        // along its normal; the step after it (surface_max_mm alone for them) keeps
+        // vertex 0 there and brings vertex 2 on.
+        let carried = carry_corrections(&v, &corr, rot.matrix());
+        let step = remaining_widening(&widening, &corr);
+        let (out, _) = project_onto_scan(&carried, &scan, 1.0, Some(&step));
+        for i in 0..3 {
+            assert!(err(out[i]).abs() < 0.02, "vertex {i}: {} mm off the moved sphere", err(out[i]));
+            let (a, b) = ((Vector3::from(v[i]) - centre).normalize(), (Vector3::from(out[i]) - centre).normalize());
+            assert!(a.dot(&b) > 1.0 - 1e-6, "vertex {i} slid {} rad along the sphere", a.dot(&b).min(1.0).acos());
+        }
+        assert_eq!(carried[2], v[2], "no correction, no carry");
+        assert_eq!(out[3], v[3], "over the first frame's hole it stays");
     }
 }
