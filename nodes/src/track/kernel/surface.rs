@@ -79,8 +79,12 @@ pub fn first_frame_widening(matches: &[ScanMatch], max_distance: f64, cap: f64) 
 /// The first frame's correction of each vertex that [`first_frame_widening`]
 /// widened beyond `max_mm`: the move from the base mesh onto its nearest point's
 /// plane on the first frame's scan (`-signed * normal`), when the widened limit
-/// reaches that plane; `None` for every other vertex.
+/// reaches that plane; `None` for every other vertex. `max_mm` <= 0 (the step
+/// turned off) gives none.
 pub fn first_frame_corrections(matches: &[ScanMatch], widening: &[f64], max_mm: f64) -> Vec<Option<[f64; 3]>> {
+    if max_mm.is_nan() || max_mm <= 0.0 {
+        return vec![None; matches.len()];
+    }
     matches
         .iter()
         .zip(widening)
@@ -356,6 +360,7 @@ mod tests {
         assert!(corr[0].is_some() && corr[1].is_some(), "{corr:?}");
         assert_eq!(corr[2], None, "within max_mm: the frame's own step reaches it");
         assert_eq!(corr[3], None, "over the hole: no correction");
+        assert!(first_frame_corrections(&m0, &widening, 0.0).iter().all(Option::is_none), "the step turned off");
         for i in 0..2 {
             let c = corr[i].unwrap();
             let on = [base[i][0] + c[0], base[i][1] + c[1], base[i][2] + c[2]];
