@@ -329,13 +329,14 @@ impl Op for TrackFine {
             // With surface_first_mode = "carry", the widened vertices' first-frame
             // corrections, carried into every frame by the head's rotation; their own
             // limit in each frame's step is then surface_max_mm alone.
-            let carried = match (&first_matches, &first_offsets) {
-                (Some(m), Some(w)) if surface_carry => Some(first_frame_corrections(m, w, surface_max)),
-                _ => None,
-            };
-            let step_offsets: Option<Vec<f64>> = match (&first_offsets, &carried) {
-                (Some(w), Some(c)) => Some(remaining_widening(w, c)),
-                (w, _) => w.clone(),
+            let carried = first_matches
+                .as_deref()
+                .zip(first_offsets.as_deref())
+                .filter(|_| surface_carry)
+                .map(|(m, w)| first_frame_corrections(m, w, surface_max));
+            let step_offsets = match &carried {
+                Some(c) => first_offsets.as_deref().map(|w| remaining_widening(w, c)),
+                None => first_offsets,
             };
             let fit_frame = |start: Vec<[f64; 3]>, f: &ScanFrame| -> (Vec<[f64; 3]>, FrameQuality) {
                 if !refine {
@@ -409,12 +410,13 @@ impl Op for TrackFine {
                             }
                             _ => (r.vertices, q),
                         };
-                        // Last, the detail the smooth FFD cannot bend to: every measured
-                        // vertex onto the scan's local plane, along its normal (as far as
-                        // surface_max_mm plus the vertex's first-frame offset).
-                        let v = match (&carried, &rotation) {
-                            (Some(c), Some(r)) => carry_corrections(&v, c, r),
-                            _ => v,
+                        // Last, the detail the smooth FFD cannot bend to: the first frame's
+                        // corrections carried (with surface_first_mode = "carry"), then every
+                        // measured vertex onto the scan's local plane, along its normal (as
+                        // far as surface_max_mm plus the first-frame widening it has left).
+                        let v = match carried.as_deref().zip(rotation.as_ref()) {
+                            Some((c, r)) => carry_corrections(&v, c, r),
+                            None => v,
                         };
                         (project_onto_scan(&v, &sd, surface_max, step_offsets.as_deref()).0, q)
                     }
