@@ -19,8 +19,8 @@ use crate::track::kernel::photometric::{self, PhotometricParams, TextureFrame, T
 use crate::track::kernel::slide::slide_gates;
 use crate::track::kernel::smooth::smooth_corrections;
 use crate::track::kernel::surface::{
-    carry_corrections, first_frame_corrections, first_frame_widening, foot_on_scan, project_onto_scan,
-    remaining_widening,
+    carry_corrections, first_frame_corrections, first_frame_widening, foot_on_scan, normal_angles,
+    project_onto_scan_gated, remaining_widening, NormalGate,
 };
 
 /// Reads a `stencils` table: one (parent, weight) list per fine vertex, in vertex order.
@@ -91,15 +91,16 @@ impl Op for TrackFine {
          Last, every vertex the scan measured moves along the normal of its nearest decoded point's local plane onto \
          it (`surface_max_mm`, widened per vertex by how far the base mesh was off the first frame's scan: \
          `surface_first_mm`, a correction the first frame needed carried into every frame by the head's \
-         rotation: `surface_first_mode`): the shape detail the FFD's cells are too coarse for, without moving the vertex along \
-         the skin. Once every frame is fitted, each frame's non-rigid correction (fitted minus carried coarse, its rigid part \
+         rotation: `surface_first_mode`), where the vertex's own normal agrees with that plane's to within \
+         `surface_max_angle_deg` more than it did in the first frame: the shape detail the FFD's cells are too coarse \
+         for, without moving the vertex along the skin. Once every frame is fitted, each frame's non-rigid correction (fitted minus carried coarse, its rigid part \
          kept per frame) is averaged with its neighbours' over time, per vertex and only among frames where \
          neither the coarse tracker nor the fit moved the vertex (a bilateral filter in time: `smooth_*`), which \
          takes out the per-frame noise of the fit and the texture term without smoothing the coarse motion. \
          A frame whose fit keeps too few inliers is flagged in `quality` and keeps its starting mesh."
     }
     fn version(&self) -> u32 {
-        12
+        13
     }
     fn params(&self) -> Vec<ParamDecl> {
         let mut p = vec![
@@ -238,6 +239,9 @@ impl Op for TrackFine {
         let surface_max = ctx.params.f64("surface_max_mm")?;
         let surface_first = ctx.params.f64("surface_first_mm")?;
         let surface_carry = ctx.params.str("surface_first_mode")? == "carry";
+        let surface_angle = ctx.params.f64("surface_max_angle_deg")?;
+        let surface_along_mesh = ctx.params.str("surface_direction")? == "mesh";
+        let surface_gate_first = ctx.params.bool("surface_angle_first")?;
         let slide = Slide {
             weight: ctx.params.f64("slide_weight")?,
             sigma: ctx.params.f64("slide_gate_mm")?,
@@ -313,7 +317,7 @@ impl Op for TrackFine {
             // of the sliding gate (none, and no gate, when that scan is unusable: the
             // frame itself is then flagged by its own fit below).
             let first_matches = match frames.first() {
-                Some(f0) if refine && (slide.weight > 0.0 || surface_first > 0.0) => {
+                Some(f0) if refine && (slide.weight > 0.0 || surface_first > 0.0 || surface_angle < 90.0) => {
                     first_frame_matches(f0, b, &params)
                 }
                 _ => None,
@@ -334,6 +338,12 @@ impl Op for TrackFine {
                 .zip(first_offsets.as_deref())
                 .filter(|_| surface_carry)
                 .map(|(m, w)| first_frame_corrections(m, w, surface_max));
+            // How far each vertex's normal was from the first frame's plane: the
+            // normal gate's limit is relative to it (surface_angle_first).
+            let first_angles = first_matches
+                .as_deref()
+                .filter(|_| surface_angle < 90.0 && surface_gate_first)
+                .and_then(|m| Texture::normals(b, &faces).ok().map(|n| normal_angles(&n, m)));
             let step_offsets = match &carried {
                 Some(c) => first_offsets.as_deref().map(|w| remaining_widening(w, c)),
                 None => first_offsets,
@@ -418,7 +428,18 @@ impl Op for TrackFine {
                             Some((c, r)) => carry_corrections(&v, c, r),
                             None => v,
                         };
-                        (project_onto_scan(&v, &sd, surface_max, step_offsets.as_deref()).0, q)
+                        // With surface_max_angle_deg below 90, only where the mesh's own
+                        // normal agrees with the plane's.
+                        let normals = ((surface_angle < 90.0 || surface_along_mesh) && surface_max > 0.0)
+                            .then(|| Texture::normals(&v, &faces).ok())
+                            .flatten();
+                        let gate = normals.as_deref().map(|n| NormalGate {
+                            normals: n,
+                            max_angle_deg: surface_angle,
+                            along_mesh: surface_along_mesh,
+                            first_angles: first_angles.as_deref(),
+                        });
+                        (project_onto_scan_gated(&v, &sd, surface_max, step_offsets.as_deref(), gate.as_ref()).0, q)
                     }
                     Err(e) => (start, FrameQuality { note: e.to_string(), ..FrameQuality::failed() }),
                 }
@@ -689,9 +710,39 @@ pub fn read_texture_pixels(
     Ok(out)
 }
 
-fn surface_param_decls() -> [ParamDecl; 3] {
+fn surface_param_decls() -> [ParamDecl; 6] {
     [
         surface_param_decl(),
+        ParamDecl::new(
+            "surface_angle_first",
+            ParamTy::Bool,
+            true,
+            "the normal gate's limit (surface_max_angle_deg) is added to each vertex's angle in the first frame (base \
+             mesh against the first frame's plane): a disagreement the base mesh already had does not stop the step",
+        ),
+        ParamDecl::new(
+            "surface_direction",
+            ParamTy::Choice(vec!["scan", "mesh"]),
+            "scan",
+            "the surface step's direction: `scan` along the nearest point's plane normal, `mesh` along the vertex's own \
+             normal to where that line meets the plane (within the same limit; the displaced-surface convention). \
+             paper.toml's tracking with `mesh` and no angle gate: fine drift 0.100 / 0.110 / 0.103 mm, max 3.42 / \
+             3.67 / 3.38; with an absolute 45-degree gate 0.100 / 0.109 / 0.103 and 2.67 / 3.67 / 2.27 (`scan` with \
+             the same gate: 0.099 / 0.109 / 0.103, 2.83 / 3.72 / 2.27)",
+        ),
+        ParamDecl::new(
+            "surface_max_angle_deg",
+            ParamTy::Float { min: Some(0.0), max: Some(90.0) },
+            10.0,
+            "the surface step moves a vertex only where the angle between its own normal (the mesh's, before the \
+             step) and its nearest point's plane normal is at most this (degrees), plus, with surface_angle_first, \
+             the angle the base mesh had against the first frame's plane there (v13). At the mouth's opening at a \
+             smile's apex the nearest plane turns away from the surface the vertex is on, and the step along it moved \
+             the mouth corners 1.0-1.5 mm along the skin, away from the truth. paper.toml's tracking, 90 (no gate, \
+             v12) -> 10: fine drift 0.095 / 0.105 / 0.096 -> 0.096 / 0.106 / 0.097 mm, max 2.87 / 4.07 / 2.29 -> \
+             2.86 / 3.72 / 2.27; an absolute limit of 45 (surface_angle_first = false) gave 0.099 / 0.109 / 0.103 \
+             and 2.83 / 3.72 / 2.27 (docs/tracking.md). 90 turns the test off",
+        ),
         ParamDecl::new(
             "surface_first_mode",
             ParamTy::Choice(vec!["frame", "carry"]),

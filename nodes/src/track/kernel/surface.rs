@@ -134,10 +134,66 @@ pub fn project_onto_scan(
     max_mm: f64,
     extra: Option<&[f64]>,
 ) -> (Vec<[f64; 3]>, SurfaceReport) {
+    project_onto_scan_gated(vertices, scan, max_mm, extra, None)
+}
+
+/// The mesh's own normals and the largest angle between a vertex's normal and its
+/// nearest point's plane normal at which [`project_onto_scan_gated`] still moves
+/// the vertex.
+#[derive(Debug, Clone, Copy)]
+pub struct NormalGate<'a> {
+    /// One unit normal per vertex of the mesh being projected.
+    pub normals: &'a [[f64; 3]],
+    /// The largest angle, degrees (90 or more: no gate).
+    pub max_angle_deg: f64,
+    /// Move along the vertex's own normal to the plane (where that line meets it,
+    /// within the limit) instead of along the plane's normal.
+    pub along_mesh: bool,
+    /// Each vertex's angle in the first frame ([`normal_angles`]), degrees: when
+    /// given, the gate's limit for a vertex is `max_angle_deg` plus that angle, so
+    /// a disagreement the base mesh already had (a crease it bridges, the face's
+    /// rim) does not stop the step, while one that grew with the expression does.
+    pub first_angles: Option<&'a [f64]>,
+}
+
+/// The angle (degrees, 0 to 90: either orientation of the plane) between each
+/// vertex's normal and its match's plane normal; 0 where the match is off the
+/// surface or has no finite distance.
+pub fn normal_angles(normals: &[[f64; 3]], matches: &[ScanMatch]) -> Vec<f64> {
+    normals
+        .iter()
+        .zip(matches)
+        .map(|(n, m)| {
+            let cos = (n[0] * m.normal.x + n[1] * m.normal.y + n[2] * m.normal.z).abs().min(1.0);
+            if !m.off_surface && m.signed.is_finite() {
+                cos.acos().to_degrees()
+            } else {
+                0.0
+            }
+        })
+        .collect()
+}
+
+/// [`project_onto_scan`], and with `gate` a vertex moves only where its own normal
+/// and the plane's normal are within `gate.max_angle_deg` of each other (either
+/// orientation of the plane). A move along the plane's normal is along the skin in
+/// the mesh's own frame by the sine of that angle: at the edge of a hole or across
+/// a crease the nearest point's plane turns away from the surface the vertex is on
+/// (the lip rolling into the mouth's opening), and the step there would move the
+/// vertex along the skin, which is what the FFD fit and the texture term decide.
+pub fn project_onto_scan_gated(
+    vertices: &[[f64; 3]],
+    scan: &ScanDistance,
+    max_mm: f64,
+    extra: Option<&[f64]>,
+    gate: Option<&NormalGate<'_>>,
+) -> (Vec<[f64; 3]>, SurfaceReport) {
     if max_mm.is_nan() || max_mm <= 0.0 {
         return (vertices.to_vec(), SurfaceReport { moved: 0, mean_move: 0.0 });
     }
     debug_assert!(extra.is_none_or(|e| e.len() == vertices.len()), "one widening per vertex");
+    debug_assert!(gate.is_none_or(|g| g.normals.len() == vertices.len()), "one normal per vertex");
+    let gated = gate.filter(|g| g.max_angle_deg < 90.0);
     let matches = scan.query_many(vertices);
     let mut out = Vec::with_capacity(vertices.len());
     let (mut moved, mut sum) = (0usize, 0.0f64);
@@ -146,11 +202,28 @@ pub fn project_onto_scan(
         let limit = max_mm + widen;
         // A vertex widened beyond max_mm also takes a rim point's plane, with the foot
         // on the data: the rim flags at a hole's edge change from frame to frame.
-        match foot(*x, m, limit, limit, widen > max_mm) {
+        let cos = gate.map(|g| {
+            let n = g.normals[i];
+            n[0] * m.normal.x + n[1] * m.normal.y + n[2] * m.normal.z
+        });
+        let agrees = gated.zip(cos).is_none_or(|(g, cos)| {
+            let limit = g.max_angle_deg.max(0.0) + g.first_angles.map_or(0.0, |a| a[i]);
+            limit >= 90.0 || cos.abs() >= limit.to_radians().cos()
+        });
+        let target = foot(*x, m, limit, limit, widen > max_mm).filter(|_| agrees).and_then(|q| match (gate, cos) {
+            (Some(g), Some(cos)) if g.along_mesh => {
+                // Where the line along the vertex's own normal meets the plane.
+                let t = -m.signed / cos;
+                let n = g.normals[i];
+                (cos.abs() > 1e-6 && t.abs() <= limit).then(|| [x[0] + t * n[0], x[1] + t * n[1], x[2] + t * n[2]])
+            }
+            _ => Some(q),
+        });
+        match target {
             Some(q) => {
+                sum += ((q[0] - x[0]).powi(2) + (q[1] - x[1]).powi(2) + (q[2] - x[2]).powi(2)).sqrt();
                 out.push(q);
                 moved += 1;
-                sum += m.signed.abs();
             }
             None => out.push(*x),
         }
@@ -257,6 +330,77 @@ mod tests {
         let (same, none) = project_onto_scan(&v, &scan, 0.0, None);
         assert_eq!(same, v);
         assert_eq!(none, SurfaceReport { moved: 0, mean_move: 0.0 });
+    }
+
+    #[test]
+    fn the_normal_gate_keeps_a_vertex_whose_own_normal_turns_away_from_the_plane() {
+        let r = 80.0;
+        let scan = ScanDistance::build(&cap(r, 0.0), &ScanDistanceParams::default()).unwrap();
+        // Five vertices 0.6 mm off the sphere along its normal there; their mesh
+        // normals turn away from the sphere's by 0, 20, 40 and 60 degrees (about
+        // the y axis), and the last one's is the sphere's, pointing inward.
+        let pts = [(-6.0, 3.0), (-3.0, -4.0), (2.0, 5.0), (-10.0, -2.0), (4.0, -6.0)];
+        let v: Vec<[f64; 3]> = pts.iter().map(|&(x, y)| on_sphere(r, x, y, 0.6)).collect();
+        let normal = |p: [f64; 3]| {
+            let c = [0.0, 0.0, 600.0 + r];
+            let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+            let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            nalgebra::Vector3::new(d[0] / l, d[1] / l, d[2] / l)
+        };
+        let turned = |p: [f64; 3], deg: f64| {
+            let n = nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::y_axis(), deg.to_radians()) * normal(p);
+            [n.x, n.y, n.z]
+        };
+        let normals: Vec<[f64; 3]> = v
+            .iter()
+            .zip([0.0, 20.0, 40.0, 60.0])
+            .map(|(p, a)| turned(*p, a))
+            .chain(std::iter::once({
+                let n = normal(v[4]);
+                [-n.x, -n.y, -n.z]
+            }))
+            .collect();
+        let on = |out: &[[f64; 3]], k: usize| sphere_error(r, out[k]).abs() < 0.01;
+        let gate = NormalGate { normals: &normals, max_angle_deg: 30.0, along_mesh: false, first_angles: None };
+        let (out, rep) = project_onto_scan_gated(&v, &scan, 1.0, None, Some(&gate));
+        assert_eq!(rep.moved, 3, "{rep:?}");
+        assert!(on(&out, 0) && on(&out, 1) && on(&out, 4), "within 30 degrees, either orientation: onto the sphere");
+        assert_eq!(out[2], v[2], "40 degrees: the vertex stays");
+        assert_eq!(out[3], v[3], "60 degrees: the vertex stays");
+        // 90 degrees is no gate: the same as the ungated step, which moves all five.
+        let open = NormalGate { normals: &normals, max_angle_deg: 90.0, along_mesh: false, first_angles: None };
+        let (all, rep) = project_onto_scan_gated(&v, &scan, 1.0, None, Some(&open));
+        assert_eq!(rep.moved, 5, "{rep:?}");
+        assert_eq!(all, project_onto_scan(&v, &scan, 1.0, None).0);
+        let (wide, rep) =
+            project_onto_scan_gated(&v, &scan, 1.0, None, Some(&NormalGate { max_angle_deg: 50.0, ..gate }));
+        assert_eq!(rep.moved, 4, "{rep:?}");
+        assert!(on(&wide, 2) && !on(&wide, 3));
+        // Relative to the first frame's angles: 30 degrees more than the vertex had
+        // then. The 40-degree vertex had 15 (limit 45): it moves; the 60-degree one
+        // had 25 (limit 55): it stays; the 20-degree one had 0 (limit 30): it moves.
+        let first = [0.0, 0.0, 15.0, 25.0, 0.0];
+        let rel = NormalGate { first_angles: Some(&first), ..gate };
+        let (out, rep) = project_onto_scan_gated(&v, &scan, 1.0, None, Some(&rel));
+        assert_eq!(rep.moved, 4, "{rep:?}");
+        assert!(on(&out, 1) && on(&out, 2) && !on(&out, 3));
+        // Along the vertex's own normal to the plane: the 20-degree vertex moves
+        // 0.6 / cos(20) along its turned normal, and lands on the sphere there.
+        let along = NormalGate { along_mesh: true, ..gate };
+        let (out, rep) = project_onto_scan_gated(&v, &scan, 1.0, None, Some(&along));
+        assert_eq!(rep.moved, 3, "{rep:?}");
+        let m = [out[1][0] - v[1][0], out[1][1] - v[1][1], out[1][2] - v[1][2]];
+        let n = normals[1];
+        let len = (m[0] * m[0] + m[1] * m[1] + m[2] * m[2]).sqrt();
+        let along_n = (m[0] * n[0] + m[1] * n[1] + m[2] * n[2]).abs();
+        assert!((len - 0.6 / 20f64.to_radians().cos()).abs() < 0.01, "moved {len} mm");
+        assert!((along_n - len).abs() < 1e-9, "along its own normal");
+        assert!(on(&out, 1), "{} mm off the sphere", sphere_error(r, out[1]));
+        // 0.9 mm off at 40 degrees: 1.17 mm along the normal, beyond the 1 mm limit.
+        let far: Vec<[f64; 3]> = vec![on_sphere(r, 2.0, 5.0, 0.9)];
+        let n40 = [turned(far[0], 40.0)];
+        let g = NormalGate { normals: &n40, max_angle_deg: 90.0, along_mesh: true, first_angles: None };
+        assert_eq!(project_onto_scan_gated(&far, &scan, 1.0, None, Some(&g)).0, far);
     }
 
     #[test]
