@@ -163,15 +163,19 @@ pub fn normal_angles(normals: &[[f64; 3]], matches: &[ScanMatch]) -> Vec<f64> {
     normals
         .iter()
         .zip(matches)
-        .map(|(n, m)| {
-            let cos = (n[0] * m.normal.x + n[1] * m.normal.y + n[2] * m.normal.z).abs().min(1.0);
-            if !m.off_surface && m.signed.is_finite() {
-                cos.acos().to_degrees()
-            } else {
-                0.0
-            }
-        })
+        .map(|(n, m)| if !m.off_surface && m.signed.is_finite() { plane_angle_deg(n, m) } else { 0.0 })
         .collect()
+}
+
+/// The cosine of the angle between `n` and the plane normal of `m`.
+fn cos_to_plane(n: &[f64; 3], m: &ScanMatch) -> f64 {
+    n[0] * m.normal.x + n[1] * m.normal.y + n[2] * m.normal.z
+}
+
+/// The angle (degrees, 0 to 90: either orientation of the plane) between `n` and
+/// the plane normal of `m`.
+fn plane_angle_deg(n: &[f64; 3], m: &ScanMatch) -> f64 {
+    cos_to_plane(n, m).abs().min(1.0).acos().to_degrees()
 }
 
 /// [`project_onto_scan`], and with `gate` a vertex moves only where its own normal
@@ -202,19 +206,15 @@ pub fn project_onto_scan_gated(
         let limit = max_mm + widen;
         // A vertex widened beyond max_mm also takes a rim point's plane, with the foot
         // on the data: the rim flags at a hole's edge change from frame to frame.
-        let cos = gate.map(|g| {
-            let n = g.normals[i];
-            n[0] * m.normal.x + n[1] * m.normal.y + n[2] * m.normal.z
+        let agrees = gated.is_none_or(|g| {
+            plane_angle_deg(&g.normals[i], m) <= g.max_angle_deg.max(0.0) + g.first_angles.map_or(0.0, |a| a[i])
         });
-        let agrees = gated.zip(cos).is_none_or(|(g, cos)| {
-            let limit = g.max_angle_deg.max(0.0) + g.first_angles.map_or(0.0, |a| a[i]);
-            limit >= 90.0 || cos.abs() >= limit.to_radians().cos()
-        });
-        let target = foot(*x, m, limit, limit, widen > max_mm).filter(|_| agrees).and_then(|q| match (gate, cos) {
-            (Some(g), Some(cos)) if g.along_mesh => {
+        let target = foot(*x, m, limit, limit, widen > max_mm).filter(|_| agrees).and_then(|q| match gate {
+            Some(g) if g.along_mesh => {
                 // Where the line along the vertex's own normal meets the plane.
-                let t = -m.signed / cos;
                 let n = g.normals[i];
+                let cos = cos_to_plane(&n, m);
+                let t = -m.signed / cos;
                 (cos.abs() > 1e-6 && t.abs() <= limit).then(|| [x[0] + t * n[0], x[1] + t * n[1], x[2] + t * n[2]])
             }
             _ => Some(q),
