@@ -343,7 +343,7 @@ impl Op for TrackFine {
             let first_angles = first_matches
                 .as_deref()
                 .filter(|_| surface_angle < 90.0 && surface_gate_first)
-                .and_then(|m| Texture::normals(b, &faces).ok().map(|n| normal_angles(&n, m)));
+                .and_then(|m| unit_normals(b, &faces).ok().map(|n| normal_angles(&n, m)));
             let step_offsets = match &carried {
                 Some(c) => first_offsets.as_deref().map(|w| remaining_widening(w, c)),
                 None => first_offsets,
@@ -431,7 +431,7 @@ impl Op for TrackFine {
                         // With surface_max_angle_deg below 90, only where the mesh's own
                         // normal agrees with the plane's.
                         let normals = ((surface_angle < 90.0 || surface_along_mesh) && surface_max > 0.0)
-                            .then(|| Texture::normals(&v, &faces).ok())
+                            .then(|| unit_normals(&v, &faces).ok())
                             .flatten();
                         let gate = normals.as_deref().map(|n| NormalGate {
                             normals: n,
@@ -613,11 +613,6 @@ impl Texture {
         texture_frame(&self.camera, &self.pixels, subject, frame, self.blur, self.outlier)
     }
 
-    fn normals(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> Result<Vec<[f64; 3]>, String> {
-        let n = vertex_normals(vertices, faces).map_err(|e| e.to_string())?;
-        Ok(n.iter().map(|v| [v[0], v[1], v[2]]).collect())
-    }
-
     /// Reference intensities of the base mesh in the subject's first frame.
     fn reference(
         &self,
@@ -627,7 +622,7 @@ impl Texture {
         faces: &[[u32; 3]],
     ) -> Result<Vec<Option<f64>>, OpError> {
         let tf = self.frame(subject, frame).map_err(OpError::new)?;
-        let n = Self::normals(base, faces).map_err(OpError::new)?;
+        let n = unit_normals(base, faces).map_err(OpError::new)?;
         let refs = photometric::reference(&self.camera, &tf, base, &n, &self.params);
         if refs.iter().all(|r| r.is_none()) {
             return Err(OpError::new(format!(
@@ -645,10 +640,17 @@ impl Texture {
         faces: &[[u32; 3]],
         refs: &[Option<f64>],
     ) -> Result<(Vec<[f64; 3]>, photometric::RefineReport), String> {
-        let n = Self::normals(start, faces)?;
+        let n = unit_normals(start, faces)?;
         photometric::refine(&self.camera, tf, start, &n, refs, &self.edges, &self.params)
             .map_err(|e| format!("texture term: {e}"))
     }
+}
+
+/// Unit vertex normals of a mesh (`register`'s `vertex_normals`) as plain arrays, for
+/// the texture term and the surface step's normal gate.
+fn unit_normals(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> Result<Vec<[f64; 3]>, String> {
+    let n = vertex_normals(vertices, faces).map_err(|e| e.to_string())?;
+    Ok(n.iter().map(|v| [v[0], v[1], v[2]]).collect())
 }
 
 /// One frame's texture from its decoded pixels (`pixels`, by subject and frame),

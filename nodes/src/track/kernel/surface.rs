@@ -268,13 +268,18 @@ mod tests {
         pts
     }
 
+    /// The sphere's outward unit normal at the direction of `p` from its centre.
+    fn sphere_normal(r: f64, p: [f64; 3]) -> [f64; 3] {
+        let d = [p[0], p[1], p[2] - (600.0 + r)];
+        let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        [d[0] / l, d[1] / l, d[2] / l]
+    }
+
     /// The point of the sphere at (x, y) moved `off` mm along the outward normal.
     fn on_sphere(r: f64, x: f64, y: f64, off: f64) -> [f64; 3] {
-        let c = [0.0, 0.0, 600.0 + r];
         let z = 600.0 + r - (r * r - x * x - y * y).sqrt();
-        let d = [x - c[0], y - c[1], z - c[2]];
-        let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-        [x + off * d[0] / l, y + off * d[1] / l, z + off * d[2] / l]
+        let n = sphere_normal(r, [x, y, z]);
+        [x + off * n[0], y + off * n[1], z + off * n[2]]
     }
 
     fn sphere_error(r: f64, p: [f64; 3]) -> f64 {
@@ -341,24 +346,16 @@ mod tests {
         // the y axis), and the last one's is the sphere's, pointing inward.
         let pts = [(-6.0, 3.0), (-3.0, -4.0), (2.0, 5.0), (-10.0, -2.0), (4.0, -6.0)];
         let v: Vec<[f64; 3]> = pts.iter().map(|&(x, y)| on_sphere(r, x, y, 0.6)).collect();
-        let normal = |p: [f64; 3]| {
-            let c = [0.0, 0.0, 600.0 + r];
-            let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
-            let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            nalgebra::Vector3::new(d[0] / l, d[1] / l, d[2] / l)
-        };
         let turned = |p: [f64; 3], deg: f64| {
-            let n = nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::y_axis(), deg.to_radians()) * normal(p);
+            let n = nalgebra::Vector3::from(sphere_normal(r, p));
+            let n = nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::y_axis(), deg.to_radians()) * n;
             [n.x, n.y, n.z]
         };
         let normals: Vec<[f64; 3]> = v
             .iter()
             .zip([0.0, 20.0, 40.0, 60.0])
             .map(|(p, a)| turned(*p, a))
-            .chain(std::iter::once({
-                let n = normal(v[4]);
-                [-n.x, -n.y, -n.z]
-            }))
+            .chain(std::iter::once(sphere_normal(r, v[4]).map(|c| -c)))
             .collect();
         let on = |out: &[[f64; 3]], k: usize| sphere_error(r, out[k]).abs() < 0.01;
         let gate = NormalGate { normals: &normals, max_angle_deg: 30.0, along_mesh: false, first_angles: None };
